@@ -1,0 +1,174 @@
+"""The physics mechanism T as the rest of the system sees it.
+
+A backend simulates one :class:`Scene` (the blocks' static properties) from many
+initial poses at once and returns one :class:`RolloutOutcomes` row per rollout.
+Workers call backends; nothing else does. Backends never sample noise: the poses
+they get are concrete states drawn by the coordinator.
+
+Pose arrays have shape ``(rollouts, blocks, 7)``: position x, y, z in metres
+followed by the orientation quaternion x, y, z, w.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+POSE_WIDTH = 7
+
+
+@dataclass(frozen=True)
+class BlockBody:
+    """Static properties of one block: full extents along its local axes."""
+
+    name: str
+    size_m: tuple[float, float, float]
+    mass_kg: float
+    friction: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The blocks of one rollout job, bottom to top as listed in the tower."""
+
+    bodies: tuple[BlockBody, ...]
+
+    @property
+    def n_blocks(self) -> int:
+        return len(self.bodies)
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """Termination rules shared by every backend.
+
+    A rollout is called *fell* at the first check where any block has moved more
+    than ``fall_displacement_m`` from its initial position or tilted more than
+    ``fall_tilt_deg`` from its initial orientation. It is called *stood* once
+    ``t >= settle_time_s`` and every block has been slower than
+    ``rest_linear_speed_m_s`` / ``rest_angular_speed_rad_s`` for ``rest_checks``
+    consecutive checks, or when ``horizon_s`` is reached without a fall.
+    After a fall the simulation continues for ``fall_grace_s`` so that
+    ``block_fell`` names every block the collapse carries, not only the first.
+    """
+
+    fall_displacement_m: float = 0.01
+    fall_tilt_deg: float = 10.0
+    settle_time_s: float = 0.2
+    rest_linear_speed_m_s: float = 0.002
+    rest_angular_speed_rad_s: float = 0.05
+    rest_checks: int = 5
+    check_interval_s: float = 0.01
+    horizon_s: float = 2.0
+    fall_grace_s: float = 0.1
+    record_final_poses: bool = False
+
+    LIMITS: ClassVar[dict[str, tuple[float, float]]] = {
+        "fall_displacement_m": (1e-4, 1.0),
+        "fall_tilt_deg": (0.1, 90.0),
+        "settle_time_s": (0.0, 10.0),
+        "rest_linear_speed_m_s": (1e-6, 1.0),
+        "rest_angular_speed_rad_s": (1e-6, 10.0),
+        "rest_checks": (1, 1000),
+        "check_interval_s": (1e-4, 1.0),
+        "horizon_s": (0.01, 20.0),
+        "fall_grace_s": (0.0, 5.0),
+    }
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "SimSettings":
+        from .errors import InvalidInput
+
+        data = dict(data or {})
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise InvalidInput(f"unknown setting {unknown[0]!r}", field=f"settings.{unknown[0]}")
+        for key, value in data.items():
+            if key == "record_final_poses":
+                if not isinstance(value, bool):
+                    raise InvalidInput("must be a boolean", field=f"settings.{key}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise InvalidInput("must be a number", field=f"settings.{key}")
+            lo, hi = cls.LIMITS[key]
+            if not (lo <= value <= hi):
+                raise InvalidInput(f"must be within [{lo}, {hi}], got {value}", field=f"settings.{key}", limit=[lo, hi])
+            if key == "rest_checks":
+                data[key] = int(value)
+        return cls(**data)
+
+
+@dataclass
+class RolloutOutcomes:
+    """Per-rollout results of one batch; row i belongs to initial pose i."""
+
+    fell: np.ndarray  # (R,) bool
+    block_fell: np.ndarray  # (R, n) bool
+    max_displacement_m: np.ndarray  # (R,) float, max over blocks and checks
+    max_tilt_deg: np.ndarray  # (R,) float
+    sim_time_s: np.ndarray  # (R,) float, simulated time when the rollout was called
+    final_poses: np.ndarray | None = field(default=None)  # (R, n, 7) when requested
+
+    def __len__(self) -> int:
+        return int(self.fell.shape[0])
+
+    @classmethod
+    def empty(cls, rollouts: int, blocks: int, with_poses: bool = False) -> "RolloutOutcomes":
+        return cls(
+            fell=np.zeros(rollouts, dtype=bool),
+            block_fell=np.zeros((rollouts, blocks), dtype=bool),
+            max_displacement_m=np.zeros(rollouts),
+            max_tilt_deg=np.zeros(rollouts),
+            sim_time_s=np.zeros(rollouts),
+            final_poses=np.zeros((rollouts, blocks, POSE_WIDTH)) if with_poses else None,
+        )
+
+    @classmethod
+    def concatenate(cls, parts: list["RolloutOutcomes"]) -> "RolloutOutcomes":
+        with_poses = all(p.final_poses is not None for p in parts) and bool(parts)
+        return cls(
+            fell=np.concatenate([p.fell for p in parts]),
+            block_fell=np.concatenate([p.block_fell for p in parts]),
+            max_displacement_m=np.concatenate([p.max_displacement_m for p in parts]),
+            max_tilt_deg=np.concatenate([p.max_tilt_deg for p in parts]),
+            sim_time_s=np.concatenate([p.sim_time_s for p in parts]),
+            final_poses=np.concatenate([p.final_poses for p in parts]) if with_poses else None,  # type: ignore[misc]
+        )
+
+
+class PhysicsBackend(abc.ABC):
+    """One physics engine behind the batch interface.
+
+    Contract:
+    - ``simulate`` is deterministic: the same scene, poses and settings give the
+      same outcomes on every call, in any order, in any process.
+    - ``poses`` has shape ``(R, scene.n_blocks, 7)``; the result has R rows.
+    - Engine failures raise :class:`stackcause.errors.SimulationFailed`.
+    """
+
+    name: ClassVar[str] = ""
+
+    @abc.abstractmethod
+    def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings) -> RolloutOutcomes:
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """Engine version and solver settings, for answers and benchmarks."""
+        return {"name": self.name}
+
+    def close(self) -> None:
+        """Release engine resources; the backend is unusable afterwards."""
+
+    def __enter__(self) -> "PhysicsBackend":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
