@@ -3,6 +3,7 @@
     StackcauseError                  base; carries a stable ``code``
     ├── InvalidInput                 a request, tower or episode broke a rule
     │   │                            (``field`` names where, ``limit`` the rule)
+    │   ├── MalformedPayload         the bytes are not MessagePack/JSON at all
     │   ├── InvalidTower             a tower file is malformed or physically impossible
     │   └── LimitExceeded            a sample count, grid or payload is over a configured limit
     ├── UnknownQuery                 no such query name on the API
@@ -50,6 +51,10 @@ class StackcauseError(Exception):
 
 class InvalidInput(StackcauseError):
     code = "invalid_input"
+
+
+class MalformedPayload(InvalidInput):
+    code = "malformed"
 
 
 class InvalidTower(InvalidInput):

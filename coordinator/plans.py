@@ -1,0 +1,123 @@
+"""Query plans: pure state machines from a request to rollout jobs to an answer.
+
+A plan knows nothing of Zenoh or engines. ``start()`` and ``on_result()``
+return a :class:`Step`: jobs to run, job keys no longer needed, and, once the
+plan is complete, the answer. A plan's answer depends only on the outcomes of
+its jobs, never on the order they arrive in, so the same seed gives the same
+answer on one worker, on four, in-process, or with a worker dying on the way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from stackcause import stats
+from stackcause.noise import sample_true_states
+from stackcause.physics import RolloutOutcomes, Scene, SimSettings
+
+from .requests import StabilityRequest
+
+DEFAULT_JOB_ROLLOUTS = 25
+
+
+@dataclass(frozen=True)
+class RolloutJob:
+    """A batch of rollouts of one scene. ``key`` is unique within its plan."""
+
+    key: int
+    scene: Scene
+    poses: np.ndarray  # (R, n, 7) concrete initial states
+    settings: SimSettings
+    tag: Any = None  # the plan's own bookkeeping (e.g. which candidate, which world)
+
+    @property
+    def rollouts(self) -> int:
+        return int(self.poses.shape[0])
+
+
+@dataclass
+class Step:
+    jobs: list[RolloutJob] = field(default_factory=list)
+    cancel: list[int] = field(default_factory=list)
+    answer: dict[str, Any] | None = None
+
+
+class QueryPlan(Protocol):
+    kind: str
+    backend: str | None
+
+    def start(self) -> Step: ...
+
+    def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step: ...
+
+
+def sample_chunks(n_samples: int, chunk: int) -> list[np.ndarray]:
+    return [np.arange(lo, min(lo + chunk, n_samples)) for lo in range(0, n_samples, chunk)]
+
+
+class StabilityPlan:
+    """Monte Carlo over S0 ~ p(S0 | z0) with A = NULL: one rollout per sample."""
+
+    kind = "stability"
+
+    def __init__(self, request: StabilityRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS):
+        self.request = request
+        self.backend = request.backend
+        self.job_rollouts = job_rollouts
+        self._pending: set[int] = set()
+        n = request.tower.n_blocks
+        self._fell = np.zeros(request.samples, dtype=bool)
+        self._block_fell = np.zeros((request.samples, n), dtype=bool)
+        self._sim_time = np.zeros(request.samples)
+
+    def start(self) -> Step:
+        req = self.request
+        tower = req.tower
+        jobs = []
+        for key, idx in enumerate(sample_chunks(req.samples, self.job_rollouts)):
+            poses = sample_true_states(tower.poses, tower.sizes, req.sensor_noise, req.seed, idx)
+            jobs.append(RolloutJob(key, tower.scene, poses, req.settings, tag=idx))
+            self._pending.add(key)
+        return Step(jobs=jobs)
+
+    def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
+        if job.key not in self._pending:
+            return Step()  # a duplicate; counted once already
+        self._pending.discard(job.key)
+        idx = job.tag
+        self._fell[idx] = outcomes.fell
+        self._block_fell[idx] = outcomes.block_fell
+        self._sim_time[idx] = outcomes.sim_time_s
+        if self._pending:
+            return Step()
+        return Step(answer=self.answer())
+
+    def progress(self) -> tuple[int, int]:
+        """Rollouts done and planned so far."""
+        return self.request.samples - self._pending_rollouts(), self.request.samples
+
+    def _pending_rollouts(self) -> int:
+        return sum(min(self.job_rollouts, self.request.samples - k * self.job_rollouts) for k in self._pending)
+
+    def answer(self) -> dict[str, Any]:
+        req = self.request
+        n = req.samples
+        stood = int(n - self._fell.sum())
+        lo, hi = stats.wilson_interval(stood, n)
+        return {
+            "query": "stability",
+            "p_stable": stood / n,
+            "ci": [lo, hi],
+            "samples": n,
+            "stood": stood,
+            "rollouts": n,
+            "seed": req.seed,
+            "sensor_noise": req.sensor_noise.to_dict(),
+            "blocks": [
+                {"name": b.name, "p_fell": float(self._block_fell[:, i].mean())} for i, b in enumerate(req.tower.blocks)
+            ],
+            "mean_sim_time_s": float(self._sim_time.mean()),
+        }

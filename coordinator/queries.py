@@ -1,0 +1,17 @@
+"""The API's query names and how each becomes a plan."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from .plans import QueryPlan, StabilityPlan
+from .requests import Limits, parse_stability
+
+
+def stability_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
+    return StabilityPlan(parse_stability(request, limits), job_rollouts=job_rollouts)
+
+
+PLANNERS: dict[str, Callable[[Any, Limits, int], QueryPlan]] = {
+    "stability": stability_plan,
+}

@@ -1,0 +1,141 @@
+"""Decoded API requests: validation into typed, frozen request objects.
+
+Each ``parse_*`` takes the decoded payload (a dict from MessagePack or JSON)
+and the coordinator's :class:`Limits`, and either returns a request or raises
+:class:`~stackcause.errors.InvalidInput` naming the field and the limit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from stackcause.errors import InvalidInput, LimitExceeded
+from stackcause.noise import SensorNoise
+from stackcause.physics import SimSettings
+from stackcause.tower import Tower, parse_tower
+
+API_VERSION = 1
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one query may ask for; configurable on the coordinator."""
+
+    max_samples: int = 20_000
+    max_blocks: int = 32
+    max_grid: int = 25
+    max_samples_per_candidate: int = 1_000
+    max_explain_samples: int = 20_000
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "Limits":
+        data = dict(data or {})
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InvalidInput(f"unknown limit {unknown[0]!r}", field=f"limits.{unknown[0]}")
+        return cls(**{k: int(v) for k, v in data.items()})
+
+
+@dataclass(frozen=True)
+class StabilityRequest:
+    """P(Y = stands | z0, do(A = NULL)) by Monte Carlo over S0 ~ p(S0 | z0)."""
+
+    tower: Tower
+    samples: int = 200
+    seed: int = 0
+    sensor_noise: SensorNoise = field(default_factory=SensorNoise)
+    backend: str | None = None
+    settings: SimSettings = field(default_factory=SimSettings)
+
+
+def check_fields(data: Any, allowed: set[str], required: set[str], where: str = "") -> dict[str, Any]:
+    prefix = f"{where}." if where else ""
+    if not isinstance(data, dict):
+        raise InvalidInput(f"the request must be a map/object, got {type(data).__name__}", field=where or None)
+    for key in data:
+        if not isinstance(key, str):
+            raise InvalidInput(f"field names must be strings, got {type(key).__name__}", field=where or None)
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise InvalidInput(f"unknown field {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})", field=prefix + unknown[0])
+    missing = sorted(required - set(data))
+    if missing:
+        raise InvalidInput(f"missing required field {missing[0]!r}", field=prefix + missing[0])
+    version = data.get("v", API_VERSION)
+    if version != API_VERSION:
+        raise InvalidInput(f"unsupported API version {version!r}; this coordinator speaks v{API_VERSION}", field=prefix + "v")
+    return data
+
+
+def int_field(data: dict[str, Any], name: str, default: int, lo: int, hi: int, *, limit_name: str | None = None) -> int:
+    value = data.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer() and math.isfinite(value):
+            value = int(value)
+        else:
+            raise InvalidInput(f"must be an integer, got {type(value).__name__}", field=name)
+    if value < lo:
+        raise InvalidInput(f"must be at least {lo}, got {value}", field=name, limit=lo)
+    if value > hi:
+        raise LimitExceeded(
+            f"{value} is over the {'configured ' if limit_name else ''}limit of {hi}"
+            + (f" ({limit_name})" if limit_name else ""),
+            field=name,
+            limit=hi,
+        )
+    return value
+
+
+def float_field(data: dict[str, Any], name: str, default: float, lo: float, hi: float) -> float:
+    value = data.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InvalidInput(f"must be a number, got {type(value).__name__}", field=name)
+    value = float(value)
+    if not math.isfinite(value):
+        raise InvalidInput(f"must be finite, got {value}", field=name)
+    if not (lo <= value <= hi):
+        raise InvalidInput(f"must be within [{lo}, {hi}], got {value}", field=name, limit=[lo, hi])
+    return value
+
+
+def backend_field(data: dict[str, Any]) -> str | None:
+    value = data.get("backend")
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value or len(value) > 64:
+        raise InvalidInput("must be a backend name (a short string)", field="backend")
+    return value
+
+
+def tower_field(data: dict[str, Any], limits: Limits, name: str = "tower") -> Tower:
+    tower = parse_tower(data.get(name), field=name)
+    if tower.n_blocks > limits.max_blocks:
+        raise LimitExceeded(
+            f"has {tower.n_blocks} blocks; the configured limit is {limits.max_blocks}",
+            field=f"{name}.blocks",
+            limit=limits.max_blocks,
+        )
+    return tower
+
+
+def settings_field(data: dict[str, Any]) -> SimSettings:
+    value = data.get("settings")
+    if value is not None and not isinstance(value, dict):
+        raise InvalidInput("must be a map of simulation settings", field="settings")
+    return SimSettings.from_dict(value)
+
+
+def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
+    data = check_fields(data, {"v", "tower", "samples", "seed", "sensor_noise", "backend", "settings"}, {"tower"})
+    return StabilityRequest(
+        tower=tower_field(data, limits),
+        samples=int_field(data, "samples", 200, 1, limits.max_samples, limit_name="max_samples"),
+        seed=int_field(data, "seed", 0, 0, MAX_SEED),
+        sensor_noise=SensorNoise.from_dict(data.get("sensor_noise"), "sensor_noise"),
+        backend=backend_field(data),
+        settings=settings_field(data),
+    )

@@ -1,0 +1,284 @@
+"""The ``stackcause`` command line.
+
+Query commands (``predict``; ``place`` and ``explain`` later) talk to a
+coordinator over Zenoh: the one at ``--connect`` if given, otherwise an
+embedded farm started for the call (a coordinator in this process and one
+worker process per core on loopback) and stopped afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+from . import config as configfile
+from .errors import StackcauseError
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if not getattr(args, "verbose", False) else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except StackcauseError as exc:
+        print(f"stackcause: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stackcause", description=__doc__.split("\n\n")[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="log what the farm is doing")
+    sub = parser.add_subparsers(metavar="COMMAND")
+
+    p = sub.add_parser("predict", help="probability that each tower stands, P(Y | z0, do(A=NULL))")
+    p.add_argument("towers", nargs="+", type=Path, metavar="TOWER.json")
+    p.add_argument("--samples", type=int, default=200, help="Monte Carlo samples of the true state (default 200)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sensor-sigma", type=float, default=0.0, metavar="METRES",
+                   help="standard deviation of every block's observed x and y (default 0)")
+    p.add_argument("--sensor-sigma-yaw", type=float, default=0.0, metavar="RADIANS")
+    _farm_arguments(p)
+    p.add_argument("--json", action="store_true", help="one JSON object per tower per line")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("worker", help="run a worker process that serves rollout jobs")
+    p.add_argument("--backend", default=None, help="physics backend plugin (default mujoco)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--threads", type=int, default=None, help="executor threads, each with its own engine (default 1)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE", help="worker TOML config")
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("serve", help="run the coordinator: the query API and dispatch")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--backend", default=None, help="default backend for queries that name none")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE", help="coordinator TOML config")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("router", help="run a Zenoh router for several machines")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE", help="zenoh JSON5 config")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("status", help="workers, jobs in flight, throughput and recent errors")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=True)
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("backends", help="list the physics backends the installed plugins provide")
+    p.set_defaults(func=cmd_backends)
+    return parser
+
+
+def _farm_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", default=None, help="physics backend (default: the coordinator's, mujoco)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="use a running coordinator (default: start an embedded farm)")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="zenoh JSON5 config for the client (TLS, credentials)")
+    p.add_argument("--workers", type=int, default=None, help="embedded farm: worker processes (default: one per core)")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="SECONDS")
+
+
+@contextlib.contextmanager
+def _client(args: argparse.Namespace) -> Iterator[Any]:
+    """A client of the coordinator named on the command line, or of an embedded farm."""
+    from .client import Client
+
+    if args.connect:
+        with Client(args.connect, config_file=args.zenoh_config, timeout_s=args.timeout) as client:
+            yield client
+        return
+    from coordinator.embedded import EmbeddedFarm
+
+    backend = args.backend or "mujoco"
+    with EmbeddedFarm(workers=args.workers, backend=backend) as farm:
+        with Client(farm.endpoint, timeout_s=args.timeout) as client:
+            yield client
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr, drawn only for a terminal and for long work."""
+
+    def __init__(self, label: str, enabled: bool | None = None, delay_s: float = 1.0):
+        self.label = label
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.started = time.monotonic()
+        self.delay_s = delay_s
+        self.drawn = False
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled or time.monotonic() - self.started < self.delay_s or total <= 0:
+            return
+        width = 30
+        filled = int(width * min(1.0, done / total))
+        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} rollouts")
+        sys.stderr.flush()
+        self.drawn = True
+
+    def close(self) -> None:
+        if self.drawn:
+            sys.stderr.write("\r\033[K")
+            sys.stderr.flush()
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from .tower import load_tower
+
+    towers = [(path, load_tower(path)) for path in args.towers]  # fail fast on a bad file
+    with _client(args) as client:
+        for path, tower in towers:
+            bar = ProgressBar(str(path))
+            try:
+                answer = client.stability(
+                    tower,
+                    samples=args.samples,
+                    seed=args.seed,
+                    sensor_sigma_m=args.sensor_sigma,
+                    sensor_sigma_yaw_rad=args.sensor_sigma_yaw,
+                    backend=args.backend,
+                    progress=bar,
+                )
+            finally:
+                bar.close()
+            answer = {"tower": str(path), **answer}
+            if args.json:
+                print(json.dumps(answer), flush=True)
+            else:
+                print(format_stability(answer), flush=True)
+    return 0
+
+
+def format_stability(answer: dict[str, Any]) -> str:
+    lo, hi = answer["ci"]
+    lines = [
+        f"{answer['tower']}: P(stands) = {answer['p_stable']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]"
+        f"  ({answer['samples']} samples, {answer['backend']}, seed {answer['seed']}, {answer.get('elapsed_s', 0):.2f} s)"
+    ]
+    risky = sorted((b for b in answer["blocks"] if b["p_fell"] > 0), key=lambda b: -b["p_fell"])[:3]
+    if risky:
+        lines.append("  most likely to fall: " + ", ".join(f"{b['name']} {b['p_fell']:.2f}" for b in risky))
+    return "\n".join(lines)
+
+
+def _wait_for_signal() -> None:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from workers.worker import Worker
+
+    conf = configfile.load_worker_config(args.config)
+    backend = args.backend or conf.backend
+    threads = args.threads or conf.threads
+    connect = args.connect or conf.connect
+    listen = args.listen or conf.listen
+    zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
+                                    lease_ms=conf.lease_ms, shared_memory=conf.shared_memory)
+    with zenoh.open(zconf) as session:
+        worker = Worker(session, backend, threads=threads, backend_options=conf.backend_options).start()
+        print(f"worker {worker.worker_id}: backend {backend}, {threads} thread(s)", file=sys.stderr, flush=True)
+        try:
+            _wait_for_signal()
+        finally:
+            worker.close()
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from coordinator.service import CoordinatorService
+
+    conf = configfile.load_coordinator_config(args.config, default_backend=args.backend)
+    listen = args.listen or conf.listen
+    connect = args.connect or conf.connect
+    if not listen and not connect:
+        listen = ["tcp/127.0.0.1:7447"]
+    zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
+                                    shared_memory=conf.shared_memory)
+    with zenoh.open(zconf) as session:
+        service = CoordinatorService(session, conf.coordinator).start()
+        where = ", ".join(listen or connect)
+        print(f"coordinator serving stackcause/api/v1 on {where} (default backend "
+              f"{conf.coordinator.dispatch.default_backend})", file=sys.stderr, flush=True)
+        try:
+            _wait_for_signal()
+        finally:
+            service.close()
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from .zenoh_config import make_config
+
+    listen = args.listen or ([] if args.config else ["tcp/0.0.0.0:7447"])
+    with zenoh.open(make_config(mode="router", listen=listen, config_file=args.config)):
+        print(f"zenoh router listening on {', '.join(listen) or 'the endpoints in ' + str(args.config)}",
+              file=sys.stderr, flush=True)
+        _wait_for_signal()
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from .client import Client
+
+    with Client(args.connect, config_file=args.zenoh_config, timeout_s=10.0) as client:
+        status = client.status()
+    if args.json:
+        print(json.dumps(status))
+        return 0
+    print(f"workers: {len(status['workers'])}   jobs in flight: {status['jobs_in_flight']}   "
+          f"queries: {status['queries_active']}/{status['queries_limit']}   "
+          f"rollouts/s (10 s): {status['rollouts_per_s']:.0f}   default backend: {status['default_backend']}")
+    for backend, info in sorted(status["backends"].items()):
+        print(f"  {backend}: {info['workers']} worker(s), capacity {info['capacity']}")
+    for w in status["workers"]:
+        flag = "  (quarantined)" if w["quarantined"] else ""
+        print(f"    {w['id']}  {w['backend']}  capacity {w['capacity']}  in flight {w['jobs_in_flight']}  "
+              f"done {w['jobs_done']} jobs / {w['rollouts_done']} rollouts{flag}")
+    if status["recent_errors"]:
+        print("recent errors:")
+        for e in status["recent_errors"][-10:]:
+            print(f"  {e['code']}: {e['message']}")
+    return 0
+
+
+def cmd_backends(args: argparse.Namespace) -> int:
+    from .backends import default_registry
+
+    registry = default_registry()
+    for name in registry.names():
+        bt = registry.get(name)
+        state = "available" if bt.available() else f"not installed ({bt.install_hint})"
+        print(f"{name:10s} {state}  {bt.summary}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,144 @@
+"""``stackcause.Client``: the Python face of the query API.
+
+    with stackcause.Client("tcp/127.0.0.1:7447") as client:
+        answer = client.stability(load_tower("examples/tower5.json"), samples=500, seed=1)
+
+Every call is one Zenoh get on ``stackcause/api/v1/<name>``; error replies come
+back as the :mod:`stackcause.errors` class the coordinator raised.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from . import protocol
+from .errors import CoordinatorUnreachable, QueryTimeout, StackcauseError, from_wire
+from .tower import Tower, load_tower
+
+ProgressCallback = Callable[[int, int], None]
+
+
+class Client:
+    """A connection to a coordinator.
+
+    ``connect`` is one endpoint or several (``tcp/host:port``); ``config_file``
+    a zenoh JSON5 file for TLS, credentials and the like. ``session`` reuses an
+    open Zenoh session instead (the client then does not close it).
+    """
+
+    def __init__(
+        self,
+        connect: str | Sequence[str] | None = None,
+        *,
+        config_file: str | Path | None = None,
+        session: Any = None,
+        timeout_s: float = 600.0,
+        mode: str = "client",
+    ):
+        from .zenoh_config import make_config
+
+        self.timeout_s = timeout_s
+        self._owns_session = session is None
+        if session is None:
+            import zenoh
+
+            endpoints = [connect] if isinstance(connect, str) else list(connect or [])
+            session = zenoh.open(make_config(mode=mode, connect=endpoints, config_file=config_file))
+        self.session = session
+
+    def close(self) -> None:
+        if self._owns_session and self.session is not None:
+            self.session.close()
+        self.session = None
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- queries ------------------------------------------------------------------
+
+    def stability(
+        self,
+        tower: Tower | dict[str, Any] | str | Path,
+        *,
+        samples: int = 200,
+        seed: int = 0,
+        sensor_sigma_m: float = 0.0,
+        sensor_sigma_yaw_rad: float = 0.0,
+        backend: str | None = None,
+        settings: dict[str, Any] | None = None,
+        progress: ProgressCallback | None = None,
+    ) -> dict[str, Any]:
+        """P(tower stands | observation, do(A = NULL)) with a 95% interval."""
+        request: dict[str, Any] = {
+            "tower": _tower_dict(tower),
+            "samples": samples,
+            "seed": seed,
+            "sensor_noise": {"sigma_x_m": sensor_sigma_m, "sigma_y_m": sensor_sigma_m, "sigma_yaw_rad": sensor_sigma_yaw_rad},
+        }
+        if backend is not None:
+            request["backend"] = backend
+        if settings:
+            request["settings"] = settings
+        return self.query("stability", request, progress=progress)
+
+    def status(self) -> dict[str, Any]:
+        return self.query("status", {})
+
+    def query(self, name: str, request: dict[str, Any], *, progress: ProgressCallback | None = None) -> dict[str, Any]:
+        """Send one request and wait for its answer (or raise its error)."""
+        import zenoh
+
+        done = threading.Event()
+        box: dict[str, Any] = {}
+
+        def on_reply(reply: Any) -> None:
+            if reply.ok is not None:
+                body = protocol.decode_message(reply.ok.payload.to_bytes(), _is_json(reply.ok.encoding))
+                if isinstance(body, dict) and set(body) == {"progress"}:
+                    if progress is not None:
+                        p = body["progress"]
+                        progress(int(p.get("rollouts_done", 0)), int(p.get("rollouts_planned", 0)))
+                    return
+                box["answer"] = body
+            else:
+                try:
+                    box["error"] = from_wire(protocol.decode_message(reply.err.payload.to_bytes(), _is_json(reply.err.encoding)))
+                except Exception:
+                    box["error"] = StackcauseError(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+
+        selector = protocol.api_key(name) + ("?progress=true" if progress is not None else "")
+        started = time.monotonic()
+        self.session.get(
+            selector,
+            zenoh.handlers.Callback(on_reply, done.set),
+            payload=protocol.encode_message(request),
+            encoding=zenoh.Encoding(protocol.MSGPACK_ENCODING),
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=self.timeout_s,
+        )
+        done.wait(self.timeout_s + 5.0)
+        if "error" in box:
+            raise box["error"]
+        if "answer" in box:
+            return box["answer"]
+        if time.monotonic() - started >= self.timeout_s:
+            raise QueryTimeout(f"no answer to {name!r} within {self.timeout_s:g} s")
+        raise CoordinatorUnreachable(f"no coordinator answered on {protocol.api_key(name)}")
+
+
+def _is_json(encoding: Any) -> bool:
+    return protocol.is_json_encoding(str(encoding) if encoding is not None else None)
+
+
+def _tower_dict(tower: Tower | dict[str, Any] | str | Path) -> dict[str, Any]:
+    if isinstance(tower, Tower):
+        return tower.to_dict()
+    if isinstance(tower, (str, Path)):
+        return load_tower(tower).to_dict()
+    return tower

@@ -1,0 +1,229 @@
+"""Vectorised rigid-block geometry: quaternions, footprints, support, resting heights.
+
+Quaternions are ``[x, y, z, w]``. Every function takes arrays whose leading
+axes are batch axes (samples, blocks), so the coordinator can settle thousands
+of sampled towers in one call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Two footprints support each other only if they overlap by more than this
+# (in metres, along the separating-axis test's weakest axis): edge contact holds nothing.
+OVERLAP_EPS_M = 1e-6
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)``."""
+    q = np.asarray(q, dtype=float)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - z * w)
+    m[..., 0, 2] = 2 * (x * z + y * w)
+    m[..., 1, 0] = 2 * (x * y + z * w)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - x * w)
+    m[..., 2, 0] = 2 * (x * z - y * w)
+    m[..., 2, 1] = 2 * (y * z + x * w)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` (apply b, then a)."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def yaw_quat(yaw_rad: np.ndarray) -> np.ndarray:
+    """Quaternions of rotations by ``yaw_rad`` about world z."""
+    half = 0.5 * np.asarray(yaw_rad, dtype=float)
+    out = np.zeros(half.shape + (4,))
+    out[..., 2] = np.sin(half)
+    out[..., 3] = np.cos(half)
+    return out
+
+
+def apply_yaw(q: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Rotate orientations ``q`` by ``yaw_rad`` about the world z axis."""
+    return quat_multiply(yaw_quat(yaw_rad), q)
+
+
+def tilt_from_vertical_rad(q: np.ndarray) -> np.ndarray:
+    """How far a block is from lying flat on one of its faces."""
+    zrow = np.abs(quat_to_matrix(q)[..., 2, :])
+    return np.arccos(np.clip(zrow.max(axis=-1), -1.0, 1.0))
+
+
+def half_height(size: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Half of the vertical extent of the rotated box (its AABB in z)."""
+    r = quat_to_matrix(q)
+    return 0.5 * np.sum(np.abs(r[..., 2, :]) * np.asarray(size, dtype=float), axis=-1)
+
+
+def footprint_axes(size: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The two horizontal half-axes ``(..., 2, 2)`` of a block's footprint in xy.
+
+    For a block lying on a face, these are the two local axes that are not
+    vertical, scaled by half the block's extent along them.
+    """
+    r = quat_to_matrix(q)
+    size = np.broadcast_to(np.asarray(size, dtype=float), r.shape[:-2] + (3,))
+    vertical = np.argmax(np.abs(r[..., 2, :]), axis=-1)
+    # The two remaining local axes, in increasing index order.
+    others = np.array([[1, 2], [0, 2], [0, 1]])[vertical]  # (..., 2)
+    cols = np.take_along_axis(r[..., :2, :], others[..., None, :], axis=-1)  # (..., 2(xy), 2(axis))
+    half = 0.5 * np.take_along_axis(size, others, axis=-1)  # (..., 2)
+    axes = np.swapaxes(cols, -1, -2) * half[..., None]  # (..., 2(axis), 2(xy))
+    return axes
+
+
+def footprint_corners(center_xy: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Corners ``(..., 4, 2)`` counter-clockwise of footprints."""
+    u, v = axes[..., 0, :], axes[..., 1, :]
+    c = np.asarray(center_xy, dtype=float)
+    corners = np.stack([c + u + v, c - u + v, c - u - v, c + u - v], axis=-2)
+    # Make the winding counter-clockwise whatever the handedness of u, v.
+    cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    flip = cross < 0
+    if np.any(flip):
+        corners = np.where(flip[..., None, None], corners[..., ::-1, :], corners)
+    return corners
+
+
+def footprint_overlap_depth(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    """Separating-axis overlap of two rectangles in xy (batched).
+
+    Returns the smallest projected overlap over the four candidate axes: positive
+    when the rectangles share area, zero or negative when they only touch or are
+    apart. ``c`` is ``(..., 2)``, ``a`` the half-axes ``(..., 2, 2)``.
+    """
+    d = np.asarray(c2, dtype=float) - np.asarray(c1, dtype=float)
+    depth = np.full(d.shape[:-1], np.inf)
+    for axes in (a1, a2):
+        for k in range(2):
+            axis = axes[..., k, :]
+            norm = np.linalg.norm(axis, axis=-1)
+            n = axis / np.where(norm > 0, norm, 1.0)[..., None]
+            r1 = np.abs(np.sum(a1[..., 0, :] * n, -1)) + np.abs(np.sum(a1[..., 1, :] * n, -1))
+            r2 = np.abs(np.sum(a2[..., 0, :] * n, -1)) + np.abs(np.sum(a2[..., 1, :] * n, -1))
+            depth = np.minimum(depth, r1 + r2 - np.abs(np.sum(d * n, -1)))
+    return depth
+
+
+def settle_heights(sizes: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Drop every block onto whatever supports it, bottom to top.
+
+    ``sizes`` is ``(n, 3)``; ``poses`` is ``(N, n, 7)`` (or ``(n, 7)``). Block i
+    comes to rest on the highest top face among the blocks listed before it
+    whose footprint overlaps its own, or on the table. x, y and orientation are
+    kept; z is recomputed from the rotated vertical extent. Returns new poses.
+    """
+    poses = np.array(poses, dtype=float, copy=True)
+    single = poses.ndim == 2
+    if single:
+        poses = poses[None]
+    n = poses.shape[1]
+    sizes = np.asarray(sizes, dtype=float)
+    q = poses[..., 3:7]
+    hz = half_height(sizes[None], q)  # (N, n)
+    axes = footprint_axes(sizes[None], q)  # (N, n, 2, 2)
+    xy = poses[..., :2]
+    top = np.zeros(poses.shape[:2])
+    for i in range(n):
+        base = np.zeros(poses.shape[0])
+        for j in range(i):
+            depth = footprint_overlap_depth(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
+            base = np.where(depth > OVERLAP_EPS_M, np.maximum(base, top[:, j]), base)
+        poses[:, i, 2] = base + hz[:, i]
+        top[:, i] = base + 2 * hz[:, i]
+    return poses[0] if single else poses
+
+
+def polygon_clip(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """Intersection of two convex counter-clockwise polygons (Sutherland-Hodgman)."""
+    output = [tuple(p) for p in subject]
+    m = len(clip)
+    for k in range(m):
+        if not output:
+            break
+        a, b = clip[k], clip[(k + 1) % m]
+        edge = b - a
+
+        def inside(p: tuple[float, float]) -> bool:
+            return edge[0] * (p[1] - a[1]) - edge[1] * (p[0] - a[0]) >= -1e-12
+
+        def cross_point(p: tuple[float, float], q: tuple[float, float]) -> tuple[float, float]:
+            p_arr, q_arr = np.asarray(p), np.asarray(q)
+            dp = q_arr - p_arr
+            denom = edge[0] * dp[1] - edge[1] * dp[0]
+            t = (edge[1] * (p_arr[0] - a[0]) - edge[0] * (p_arr[1] - a[1])) / denom
+            return tuple(p_arr + t * dp)
+
+        inp, output = output, []
+        for idx in range(len(inp)):
+            cur, prev = inp[idx], inp[idx - 1]
+            if inside(cur):
+                if not inside(prev):
+                    output.append(cross_point(prev, cur))
+                output.append(cur)
+            elif inside(prev):
+                output.append(cross_point(prev, cur))
+    return np.array(output, dtype=float).reshape(-1, 2)
+
+
+def polygon_area(poly: np.ndarray) -> float:
+    if len(poly) < 3:
+        return 0.0
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull (Andrew's monotone chain)."""
+    pts = sorted(set(map(tuple, np.round(np.asarray(points, dtype=float), 12))))
+    if len(pts) <= 2:
+        return np.array(pts, dtype=float).reshape(-1, 2)
+
+    def cross(o: tuple, a: tuple, b: tuple) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[tuple] = []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    upper: list[tuple] = []
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1], dtype=float)
+
+
+def signed_distance_inside(point: np.ndarray, poly: np.ndarray) -> float:
+    """Distance from ``point`` to the boundary of a convex CCW polygon; negative outside."""
+    if len(poly) < 3:
+        return -np.inf
+    best = np.inf
+    for k in range(len(poly)):
+        a, b = poly[k], poly[(k + 1) % len(poly)]
+        edge = b - a
+        length = float(np.hypot(edge[0], edge[1]))
+        if length == 0:
+            continue
+        # Signed distance to the supporting line of this edge; positive inside.
+        d = (edge[0] * (point[1] - a[1]) - edge[1] * (point[0] - a[0])) / length
+        best = min(best, d)
+    return float(best)

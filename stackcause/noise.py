@@ -1,0 +1,148 @@
+"""Exogenous noise of the SCM and the counter-based streams it is drawn from.
+
+Every random number in a query is a pure function of ``(seed, stream name,
+sample index, draw index)``: a SplitMix64 hash of a counter, not the state of a
+generator. Sample k is therefore the same whichever worker simulates it, in
+whatever batch, in whatever order, and candidate placements that use the same
+stream share their draws (common random numbers).
+
+Noise models (Gaussian on x, y and yaw, per-axis sigmas):
+- :class:`SensorNoise` Ws: the observation is ``Z0 = S0 + Ws``; with a flat
+  prior the hidden true state given the observation is ``S0 ~ N(z0, Σ)``.
+- :class:`ActuationNoise` Wa: the executed placement is the commanded one plus Wa.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import geometry
+from .errors import InvalidInput
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_DRAW_BITS = 24  # up to 2**24 draws per sample and stream
+MAX_SAMPLE_INDEX = 2**38
+
+SENSOR_STREAM = "sensor"
+ACTUATION_STREAM = "actuation"
+
+
+def _splitmix(z: np.ndarray) -> np.ndarray:
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+def stream_key(seed: int, stream: str) -> np.uint64:
+    digest = hashlib.blake2b(f"stackcause/{seed}/{stream}".encode(), digest_size=8).digest()
+    return np.uint64(int.from_bytes(digest, "little"))
+
+
+def uniforms(seed: int, stream: str, sample_indices: np.ndarray, width: int) -> np.ndarray:
+    """``(len(sample_indices), width)`` uniforms in (0, 1], draw j of sample k fixed."""
+    idx = np.asarray(sample_indices, dtype=np.uint64).reshape(-1, 1)
+    counter = (idx << np.uint64(_DRAW_BITS)) + np.arange(width, dtype=np.uint64)[None, :]
+    with np.errstate(over="ignore"):
+        z = _splitmix(stream_key(seed, stream) + (counter + np.uint64(1)) * _GOLDEN)
+    return ((z >> np.uint64(11)).astype(np.float64) + 1.0) * (1.0 / 9007199254740992.0)
+
+
+def normals(seed: int, stream: str, sample_indices: np.ndarray, width: int) -> np.ndarray:
+    """Standard normals by Box-Muller on pairs of counter-based uniforms."""
+    u = uniforms(seed, stream, sample_indices, 2 * width)
+    radius = np.sqrt(-2.0 * np.log(u[:, 0::2]))
+    return radius * np.cos(2.0 * math.pi * u[:, 1::2])
+
+
+@dataclass(frozen=True)
+class PlanarNoise:
+    """Independent Gaussians on x, y (metres) and yaw (radians)."""
+
+    sigma_x_m: float = 0.0
+    sigma_y_m: float = 0.0
+    sigma_yaw_rad: float = 0.0
+
+    MAX_SIGMA_M = 0.1
+    MAX_SIGMA_YAW_RAD = math.pi
+
+    @property
+    def sigmas(self) -> np.ndarray:
+        return np.array([self.sigma_x_m, self.sigma_y_m, self.sigma_yaw_rad])
+
+    @property
+    def is_zero(self) -> bool:
+        return not np.any(self.sigmas)
+
+    def to_dict(self) -> dict[str, float]:
+        return {"sigma_x_m": self.sigma_x_m, "sigma_y_m": self.sigma_y_m, "sigma_yaw_rad": self.sigma_yaw_rad}
+
+    @classmethod
+    def from_dict(cls, data: Any, field: str) -> "PlanarNoise":
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            raise InvalidInput("must be an object with sigma_x_m, sigma_y_m, sigma_yaw_rad", field=field)
+        names = ("sigma_x_m", "sigma_y_m", "sigma_yaw_rad")
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise InvalidInput(f"unknown field {unknown[0]!r} (allowed: {', '.join(names)})", field=f"{field}.{unknown[0]}")
+        values = {}
+        for name in names:
+            v = data.get(name, 0.0)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise InvalidInput("must be a finite number", field=f"{field}.{name}")
+            limit = cls.MAX_SIGMA_YAW_RAD if name == "sigma_yaw_rad" else cls.MAX_SIGMA_M
+            if not (0 <= v <= limit):
+                raise InvalidInput(f"must be within [0, {limit:.4g}], got {v}", field=f"{field}.{name}", limit=limit)
+            values[name] = float(v)
+        return cls(**values)
+
+    @classmethod
+    def isotropic(cls, sigma_m: float, sigma_yaw_rad: float = 0.0) -> "PlanarNoise":
+        return cls(sigma_m, sigma_m, sigma_yaw_rad)
+
+    def draw(self, seed: int, stream: str, sample_indices: np.ndarray, count: int) -> np.ndarray:
+        """``(N, count, 3)`` offsets (dx, dy, dyaw) for ``count`` bodies per sample."""
+        eps = normals(seed, stream, sample_indices, 3 * count).reshape(-1, count, 3)
+        return eps * self.sigmas
+
+
+class SensorNoise(PlanarNoise):
+    """Ws: observation noise on each block's x, y and yaw."""
+
+
+class ActuationNoise(PlanarNoise):
+    """Wa: execution noise on a placement's x, y and yaw."""
+
+
+def perturb_poses(poses: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Shift ``(N, n, 7)`` poses by ``(N, n, 3)`` offsets in x, y and yaw (about world z)."""
+    out = np.array(poses, dtype=float, copy=True)
+    out[..., 0] += offsets[..., 0]
+    out[..., 1] += offsets[..., 1]
+    if np.any(offsets[..., 2]):
+        out[..., 3:7] = geometry.apply_yaw(out[..., 3:7], offsets[..., 2])
+    return out
+
+
+def sample_true_states(
+    observed_poses: np.ndarray, sizes: np.ndarray, sensor: PlanarNoise, seed: int, sample_indices: np.ndarray
+) -> np.ndarray:
+    """Samples of the hidden true tower S0 given the observation z0.
+
+    Returns ``(N, n, 7)`` poses, each block settled onto its support so that the
+    sampled state is physically valid (no interpenetration, no drop).
+    """
+    idx = np.asarray(sample_indices)
+    observed = np.asarray(observed_poses, dtype=float)
+    poses = np.broadcast_to(observed, (len(idx),) + observed.shape)
+    if not sensor.is_zero:
+        poses = perturb_poses(poses, sensor.draw(seed, SENSOR_STREAM, idx, observed.shape[0]))
+    return geometry.settle_heights(sizes, poses)

@@ -1,0 +1,304 @@
+"""The tower: blocks, the tower file format and its validation.
+
+A tower file is JSON (schema: ``stackcause/schema/tower.schema.json``)::
+
+    {"blocks": [
+      {"name": "red", "size": [0.05, 0.05, 0.05], "mass": 0.1,
+       "position": [0.0, 0.0, 0.025], "orientation": [0, 0, 0, 1], "friction": 0.5}
+    ]}
+
+SI units, z up, the table top at z = 0, blocks listed bottom to top. ``size``
+is the block's full extent along its own x, y, z axes; ``position`` is its
+centre; ``orientation`` a unit quaternion ``[x, y, z, w]`` (default identity)
+that must leave the block lying on one of its faces; ``friction`` the sliding
+friction coefficient (default 0.5).
+
+:func:`parse_tower` checks the structure (every error names the field) and then
+the physics: no block may interpenetrate another or float above its support by
+more than :data:`CONTACT_TOLERANCE_M`, and every block rests on the table or on
+blocks listed before it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import geometry
+from .errors import InvalidTower
+from .physics import BlockBody, Scene
+
+CONTACT_TOLERANCE_M = 1.5e-3
+"""How far a block may float above, or sink into, its support in a tower file."""
+
+FLAT_TOLERANCE_DEG = 2.0
+"""How far from lying flat on a face a block's orientation may be."""
+
+DEFAULT_FRICTION = 0.5
+MAX_BLOCKS = 64
+MAX_EXTENT_M = 10.0
+MAX_MASS_KG = 1000.0
+MAX_FRICTION = 10.0
+
+_BLOCK_FIELDS = {"name", "size", "mass", "position", "orientation", "friction"}
+_BLOCK_REQUIRED = ("name", "size", "mass", "position")
+_TOWER_FIELDS = {"blocks", "name", "description"}
+
+
+@dataclass(frozen=True)
+class Block:
+    """One rigid box. ``size_m`` is the full extent along the block's own axes."""
+
+    name: str
+    size_m: tuple[float, float, float]
+    mass_kg: float
+    position_m: tuple[float, float, float]
+    orientation_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    friction: float = DEFAULT_FRICTION
+
+    @property
+    def body(self) -> BlockBody:
+        return BlockBody(self.name, self.size_m, self.mass_kg, self.friction)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return np.array(self.position_m + self.orientation_xyzw, dtype=float)
+
+    def with_pose(self, pose: np.ndarray) -> "Block":
+        pose = np.asarray(pose, dtype=float)
+        return replace(
+            self,
+            position_m=tuple(float(v) for v in pose[:3]),  # type: ignore[arg-type]
+            orientation_xyzw=tuple(float(v) for v in pose[3:7]),  # type: ignore[arg-type]
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "size": list(self.size_m),
+            "mass": self.mass_kg,
+            "position": list(self.position_m),
+            "orientation": list(self.orientation_xyzw),
+            "friction": self.friction,
+        }
+
+
+@dataclass(frozen=True)
+class Tower:
+    """Blocks bottom to top. Build with :func:`parse_tower` to get a checked one."""
+
+    blocks: tuple[Block, ...]
+
+    @property
+    def n_blocks(self) -> int:
+        return len(self.blocks)
+
+    @property
+    def scene(self) -> Scene:
+        return Scene(tuple(b.body for b in self.blocks))
+
+    @property
+    def sizes(self) -> np.ndarray:
+        return np.array([b.size_m for b in self.blocks], dtype=float)
+
+    @property
+    def masses(self) -> np.ndarray:
+        return np.array([b.mass_kg for b in self.blocks], dtype=float)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """``(n, 7)`` poses: position then quaternion."""
+        return np.array([b.pose for b in self.blocks], dtype=float)
+
+    def with_poses(self, poses: np.ndarray) -> "Tower":
+        return Tower(tuple(b.with_pose(p) for b, p in zip(self.blocks, poses)))
+
+    def with_block(self, block: Block) -> "Tower":
+        return Tower(self.blocks + (block,))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"blocks": [b.to_dict() for b in self.blocks]}
+
+    def top_z(self) -> float:
+        hz = geometry.half_height(self.sizes, self.poses[:, 3:7])
+        return float(np.max(self.poses[:, 2] + hz))
+
+
+def load_tower(path: str | Path) -> Tower:
+    """Read and validate a tower file; errors name the file and the field."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InvalidTower(f"cannot read {path}: {exc.strerror}", field="file") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidTower(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="file") from None
+    return parse_tower(data)
+
+
+def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True) -> Tower:
+    """Validate a decoded tower object and build a :class:`Tower`."""
+    if not isinstance(data, dict):
+        raise InvalidTower(f"must be an object with a 'blocks' list, got {_type_name(data)}", field=field)
+    extra = sorted(set(data) - _TOWER_FIELDS)
+    if extra:
+        raise InvalidTower(f"unknown field {extra[0]!r} (allowed: blocks, name, description)", field=f"{field}.{extra[0]}")
+    if "blocks" not in data:
+        raise InvalidTower("missing required field 'blocks'", field=f"{field}.blocks")
+    blocks_data = data["blocks"]
+    if not isinstance(blocks_data, list):
+        raise InvalidTower(f"must be a list of blocks, got {_type_name(blocks_data)}", field=f"{field}.blocks")
+    if not blocks_data:
+        raise InvalidTower("a tower needs at least one block", field=f"{field}.blocks")
+    if len(blocks_data) > MAX_BLOCKS:
+        raise InvalidTower(
+            f"has {len(blocks_data)} blocks; the limit is {MAX_BLOCKS}", field=f"{field}.blocks", limit=MAX_BLOCKS
+        )
+    blocks = tuple(parse_block(b, field=f"{field}.blocks[{i}]") for i, b in enumerate(blocks_data))
+    names = [b.name for b in blocks]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise InvalidTower(f"duplicate block name {name!r}", field=f"{field}.blocks[{i}].name")
+    tower = Tower(blocks)
+    if check_physics:
+        check_resting(tower, field=f"{field}.blocks")
+    return tower
+
+
+def parse_block(data: Any, *, field: str = "block", require_position: bool = True) -> Block:
+    if not isinstance(data, dict):
+        raise InvalidTower(f"must be an object, got {_type_name(data)}", field=field)
+    extra = sorted(set(data) - _BLOCK_FIELDS)
+    if extra:
+        raise InvalidTower(
+            f"unknown field {extra[0]!r} (allowed: {', '.join(sorted(_BLOCK_FIELDS))})", field=f"{field}.{extra[0]}"
+        )
+    required = _BLOCK_REQUIRED if require_position else ("size", "mass")
+    for key in required:
+        if key not in data:
+            raise InvalidTower(f"missing required field {key!r}", field=f"{field}.{key}")
+    name = data.get("name", "block")
+    if not isinstance(name, str) or not name or len(name) > 64:
+        raise InvalidTower("must be a non-empty string of at most 64 characters", field=f"{field}.name")
+    size = _vector(data["size"], 3, f"{field}.size")
+    for k, v in enumerate(size):
+        if v <= 0:
+            raise InvalidTower(f"must be positive, got {v}", field=f"{field}.size[{k}]", limit="> 0")
+        if v > MAX_EXTENT_M:
+            raise InvalidTower(f"{v} m is over the limit", field=f"{field}.size[{k}]", limit=MAX_EXTENT_M)
+    mass = _number(data["mass"], f"{field}.mass")
+    if mass <= 0:
+        raise InvalidTower(f"must be positive, got {mass}", field=f"{field}.mass", limit="> 0")
+    if mass > MAX_MASS_KG:
+        raise InvalidTower(f"{mass} kg is over the limit", field=f"{field}.mass", limit=MAX_MASS_KG)
+    position = _vector(data["position"], 3, f"{field}.position") if "position" in data else (0.0, 0.0, 0.0)
+    for k, v in enumerate(position):
+        if abs(v) > 100.0:
+            raise InvalidTower(f"{v} m is outside the workspace", field=f"{field}.position[{k}]", limit=100.0)
+    orientation: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)
+    if "orientation" in data:
+        q = np.array(_vector(data["orientation"], 4, f"{field}.orientation"))
+        norm = float(np.linalg.norm(q))
+        if not (0.99 <= norm <= 1.01):
+            raise InvalidTower(f"must be a unit quaternion [x, y, z, w], norm is {norm:.4g}", field=f"{field}.orientation")
+        q = q / norm
+        tilt = math.degrees(float(geometry.tilt_from_vertical_rad(q)))
+        if tilt > FLAT_TOLERANCE_DEG:
+            raise InvalidTower(
+                f"the block must lie on one of its faces; it is tilted {tilt:.1f} degrees",
+                field=f"{field}.orientation",
+                limit=FLAT_TOLERANCE_DEG,
+            )
+        orientation = tuple(float(v) for v in q)
+    friction = DEFAULT_FRICTION
+    if "friction" in data:
+        friction = _number(data["friction"], f"{field}.friction")
+        if not (0 <= friction <= MAX_FRICTION):
+            raise InvalidTower(
+                f"must be within [0, {MAX_FRICTION}], got {friction}", field=f"{field}.friction", limit=[0, MAX_FRICTION]
+            )
+    return Block(name, size, mass, position, orientation, friction)  # type: ignore[arg-type]
+
+
+def check_resting(tower: Tower, *, field: str = "blocks", tolerance_m: float = CONTACT_TOLERANCE_M) -> None:
+    """Every block rests on the table or on earlier blocks, none intersect."""
+    sizes, poses = tower.sizes, tower.poses
+    q = poses[:, 3:7]
+    hz = geometry.half_height(sizes, q)
+    axes = geometry.footprint_axes(sizes, q)
+    bottom = poses[:, 2] - hz
+    top = poses[:, 2] + hz
+    n = tower.n_blocks
+    for i in range(n):
+        name = tower.blocks[i].name
+        if bottom[i] < -tolerance_m:
+            raise InvalidTower(
+                f"block {name!r} goes {(-bottom[i]) * 1000:.1f} mm below the table top (z = 0)",
+                field=f"{field}[{i}].position",
+                limit=tolerance_m,
+            )
+        support = 0.0
+        for j in range(n):
+            if j == i:
+                continue
+            depth = float(geometry.footprint_overlap_depth(poses[i, :2], axes[i], poses[j, :2], axes[j]))
+            if depth <= geometry.OVERLAP_EPS_M:
+                continue
+            vertical = min(top[i], top[j]) - max(bottom[i], bottom[j])
+            if vertical > tolerance_m:
+                raise InvalidTower(
+                    f"block {name!r} interpenetrates block {tower.blocks[j].name!r} by {vertical * 1000:.1f} mm",
+                    field=f"{field}[{i}].position",
+                    limit=tolerance_m,
+                )
+            if top[j] <= bottom[i] + tolerance_m:
+                if j > i:
+                    raise InvalidTower(
+                        f"block {name!r} rests on {tower.blocks[j].name!r}, which is listed after it; "
+                        "list blocks bottom to top",
+                        field=f"{field}[{i}]",
+                    )
+                support = max(support, float(top[j]))
+        gap = bottom[i] - support
+        if gap > tolerance_m:
+            what = "the table" if support == 0.0 else "the block below it"
+            if support == 0.0 and bottom[i] > tolerance_m:
+                raise InvalidTower(
+                    f"block {name!r} rests on nothing: no block is under its footprint and it is "
+                    f"{bottom[i] * 1000:.1f} mm above the table",
+                    field=f"{field}[{i}].position",
+                    limit=tolerance_m,
+                )
+            raise InvalidTower(
+                f"block {name!r} floats {gap * 1000:.1f} mm above {what}", field=f"{field}[{i}].position", limit=tolerance_m
+            )
+
+
+def _type_name(value: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}.get(
+        type(value), type(value).__name__
+    )
+
+
+def _number(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InvalidTower(f"must be a number, got {_type_name(value)}", field=field)
+    value = float(value)
+    if not math.isfinite(value):
+        raise InvalidTower(f"must be finite, got {value}", field=field)
+    return value
+
+
+def _vector(value: Any, length: int, field: str) -> tuple[float, ...]:
+    if not isinstance(value, list):
+        raise InvalidTower(f"must be a list of {length} numbers, got {_type_name(value)}", field=field)
+    if len(value) != length:
+        raise InvalidTower(f"must have {length} numbers, got {len(value)}", field=field)
+    return tuple(_number(v, f"{field}[{k}]") for k, v in enumerate(value))
