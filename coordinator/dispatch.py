@@ -10,8 +10,8 @@ Policy (see docs/farm.md for the reasons):
 - Credit-based push. A worker announces a capacity c and gets ``c * depth``
   credits; a job attempt takes one credit until its Zenoh get finishes. Faster
   workers return credits sooner, so unequal machines balance themselves.
-- Jobs of all active queries are served round-robin, so a small query is not
-  stuck behind a large one.
+- Jobs of all active queries are served round-robin (least recently served
+  first), so a small query is not stuck behind a large one.
 - A failed attempt (worker died, error reply, no reply) re-queues the job at the
   front and quarantines the worker briefly; a worker whose liveliness token
   drops loses all its attempts at once. An attempt slower than ``job_timeout_s``
@@ -264,7 +264,7 @@ class Dispatcher:
             return
         state = QueryState(ev.query_id, ev.plan, backend, ev.now)
         self.queries[ev.query_id] = state
-        self._order.append(ev.query_id)
+        self._order.appendleft(ev.query_id)  # least recently served goes first: a new query never waits a turn
         try:
             step = ev.plan.start()
         except StackcauseError as exc:
@@ -430,12 +430,11 @@ class Dispatcher:
     # -- assignment ---------------------------------------------------------------
 
     def _assign(self, now: float, out: list[Instruction]) -> None:
+        """Hand out free credits; the query served last goes to the back of the line."""
         progress = True
-        while progress and self._order:
+        while progress:
             progress = False
-            for _ in range(len(self._order)):
-                query_id = self._order[0]
-                self._order.rotate(-1)
+            for query_id in list(self._order):
                 state = self.queries[query_id]
                 job_id = self._next_job(state)
                 if job_id is None:
@@ -446,13 +445,15 @@ class Dispatcher:
                     continue
                 self._attempt_seq += 1
                 attempt_id = f"{job_id}#{self._attempt_seq}"
-                attempt = Attempt(attempt_id, job_id, worker.worker_id, now)
-                self.attempts[attempt_id] = attempt
+                self.attempts[attempt_id] = Attempt(attempt_id, job_id, worker.worker_id, now)
                 worker.attempts.add(attempt_id)
                 worker.credits -= 1
                 state.live_attempts.setdefault(job_id, set()).add(attempt_id)
                 out.append(SendJob(attempt_id, job_id, worker.worker_id, state.backend, state.jobs[job_id]))
+                self._order.remove(query_id)
+                self._order.append(query_id)
                 progress = True
+                break
 
     def _next_job(self, state: QueryState) -> str | None:
         while state.queue:
