@@ -54,7 +54,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor-sigma-yaw", type=float, default=0.0, metavar="RADIANS")
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="one JSON object per tower per line")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+                   help="draw each tower coloured by its blocks' fall probability (FILE-<n>.png for several)")
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("demo", help="the tour: predictions and pictures on the embedded farm")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for the pictures (default out/demo)")
+    p.add_argument("--samples", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    _farm_arguments(p)
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("worker", help="run a worker process that serves rollout jobs")
     p.add_argument("--backend", default=None, help="physics backend plugin (default mujoco)")
@@ -144,7 +153,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
     towers = [(path, load_tower(path)) for path in args.towers]  # fail fast on a bad file
     with _client(args) as client:
-        for path, tower in towers:
+        for k, (path, tower) in enumerate(towers):
             bar = ProgressBar(str(path))
             try:
                 answer = client.stability(
@@ -159,10 +168,48 @@ def cmd_predict(args: argparse.Namespace) -> int:
             finally:
                 bar.close()
             answer = {"tower": str(path), **answer}
+            if args.plot is not None:
+                from .pictures import stability_picture
+
+                target = args.plot if len(towers) == 1 else args.plot.with_name(f"{args.plot.stem}-{k + 1}{args.plot.suffix}")
+                answer["plot"] = str(stability_picture(tower, answer, target, title=f"{path.name}"))
             if args.json:
                 print(json.dumps(answer), flush=True)
             else:
                 print(format_stability(answer), flush=True)
+                if "plot" in answer:
+                    print(f"  picture: {answer['plot']}")
+    return 0
+
+
+DEMO_TOWERS = ("tower5.json", "leaning3.json", "toppling.json", "bridge.json", "mixed.json")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Predict the example towers under sensor noise and draw them."""
+    from .pictures import stability_picture
+    from .tower import load_tower
+
+    examples = Path(__file__).resolve().parent.parent / "examples"
+    args.out.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
+    print(f"stackcause demo: {args.samples} samples per tower, sensor noise 3 mm, "
+          f"{'coordinator at ' + ', '.join(args.connect) if args.connect else 'embedded farm'}", flush=True)
+    with _client(args) as client:
+        for name in DEMO_TOWERS:
+            tower = load_tower(examples / name)
+            bar = ProgressBar(name)
+            try:
+                answer = client.stability(tower, samples=args.samples, seed=args.seed, sensor_sigma_m=0.003,
+                                          backend=args.backend, progress=bar)
+            finally:
+                bar.close()
+            answer = {"tower": f"examples/{name}", **answer}
+            picture = stability_picture(tower, answer, args.out / f"stability-{Path(name).stem}.png",
+                                        title=f"{name}: P(stands) = {answer['p_stable']:.3f}")
+            print(format_stability(answer))
+            print(f"  picture: {picture}", flush=True)
+    print(f"done in {time.monotonic() - started:.1f} s; pictures in {args.out}/")
     return 0
 
 
@@ -178,15 +225,22 @@ def format_stability(answer: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _wait_for_signal() -> None:
-    stop = threading.Event()
+_STOP = threading.Event()
+
+
+def _catch_stop_signals() -> None:
+    """SIGINT/SIGTERM end a long-running command cleanly, even during start-up."""
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(0.5):
+        signal.signal(sig, lambda *_: _STOP.set())
+
+
+def _wait_for_signal() -> None:
+    while not _STOP.wait(0.5):
         pass
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
+    _catch_stop_signals()
     import zenoh
 
     from workers.worker import Worker
@@ -209,6 +263,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    _catch_stop_signals()
     import zenoh
 
     from coordinator.service import CoordinatorService
@@ -233,6 +288,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
+    _catch_stop_signals()
     import zenoh
 
     from .zenoh_config import make_config

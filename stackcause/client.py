@@ -46,7 +46,13 @@ class Client:
             import zenoh
 
             endpoints = [connect] if isinstance(connect, str) else list(connect or [])
-            session = zenoh.open(make_config(mode=mode, connect=endpoints, config_file=config_file))
+            try:
+                session = zenoh.open(make_config(mode=mode, connect=endpoints, config_file=config_file))
+            except zenoh.ZError as exc:
+                raise CoordinatorUnreachable(
+                    f"cannot reach a coordinator at {', '.join(endpoints) or 'the configured endpoints'}: {exc}",
+                    field="connect",
+                ) from None
         self.session = session
 
     def close(self) -> None:
