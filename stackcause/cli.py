@@ -172,7 +172,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 from .pictures import stability_picture
 
                 target = args.plot if len(towers) == 1 else args.plot.with_name(f"{args.plot.stem}-{k + 1}{args.plot.suffix}")
-                answer["plot"] = str(stability_picture(tower, answer, target, title=f"{path.name}"))
+                answer["plot"] = str(stability_picture(tower, answer, target, title=f"{path.name}: P(stands) = {answer['p_stable']:.3f}"))
             if args.json:
                 print(json.dumps(answer), flush=True)
             else:
