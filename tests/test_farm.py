@@ -249,3 +249,44 @@ def _wait_until(cond, timeout: float = 30.0) -> None:
             return
         time.sleep(0.02)
     raise AssertionError("condition not met in time")
+
+
+def test_a_frozen_worker_times_out_its_jobs_are_redispatched_and_late_results_ignored():
+    from coordinator.dispatch import DispatchConfig
+    from coordinator.service import CoordinatorConfig
+
+    request = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "samples": 600, "seed": 9,
+               "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
+    expected = in_process(request)
+    config = CoordinatorConfig(dispatch=DispatchConfig(job_timeout_s=1.0))
+    with EmbeddedFarm(workers=2, backend="mujoco", config=config) as f, Client(f.endpoint, timeout_s=120) as c:
+        frozen = f.processes[0]
+        box: dict = {}
+        t = threading.Thread(target=lambda: box.update(c.query("stability", request)))
+        t.start()
+        _wait_until(lambda: c.status()["rollouts_completed"] > 0)
+        os.kill(frozen.pid, signal.SIGSTOP)
+        try:
+            t.join(120)
+        finally:
+            os.kill(frozen.pid, signal.SIGCONT)
+        same_estimate(box, expected)
+        status = c.status()
+        assert any(e["code"] == "slow_job" for e in status["recent_errors"])
+        time.sleep(0.5)  # let the thawed worker's late replies arrive: they must not count
+        assert c.status()["rollouts_completed"] == 600
+
+
+def test_a_query_runs_only_on_workers_of_its_backend():
+    with EmbeddedFarm(workers=1, backend="mujoco") as f:
+        f.add_worker(backend="pybullet")
+        assert f.service.wait_for_workers(1, backend="pybullet", timeout_s=60)
+        with Client(f.endpoint, timeout_s=120) as c:
+            answer = c.stability(column([0, 0.01]), samples=50, backend="pybullet", sensor_sigma_m=0.003)
+            assert answer["backend"] == "pybullet"
+            workers = {w["backend"]: w for w in c.status()["workers"]}
+            assert workers["pybullet"]["rollouts_done"] == 50
+            assert workers["mujoco"]["rollouts_done"] == 0
+            request = {"tower": column([0, 0.01]).to_dict(), "samples": 50, "seed": 0, "backend": "pybullet",
+                       "sensor_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
+            same_estimate(answer, in_process(request, backend="pybullet"))
