@@ -12,6 +12,13 @@ def stability_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan
     return StabilityPlan(parse_stability(request, limits), job_rollouts=job_rollouts)
 
 
+def explain_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
+    from .explain import ExplainPlan, parse_explain
+
+    return ExplainPlan(parse_explain(request, limits), job_rollouts=job_rollouts)
+
+
 PLANNERS: dict[str, Callable[[Any, Limits, int], QueryPlan]] = {
     "stability": stability_plan,
+    "explain": explain_plan,
 }

@@ -58,6 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw each tower coloured by its blocks' fall probability (FILE-<n>.png for several)")
     p.set_defaults(func=cmd_predict)
 
+    p = sub.add_parser("explain", help="why did the tower fall (or stand)? counterfactual PN/PS/PNS per cause")
+    p.add_argument("episode", type=Path, metavar="EPISODE.json", help="an episode file (docs/explain.md)")
+    p.add_argument("--samples", type=int, default=1000, help="abduction samples (default 1000)")
+    p.add_argument("--seed", type=int, default=0)
+    _farm_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+                   help="PN/PS/PNS bars per cause, and the factual beside the counterfactual tower for the top cause")
+    p.set_defaults(func=cmd_explain)
+
     p = sub.add_parser("demo", help="the tour: predictions and pictures on the embedded farm")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for the pictures (default out/demo)")
     p.add_argument("--samples", type=int, default=300)
@@ -179,6 +189,30 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 print(format_stability(answer), flush=True)
                 if "plot" in answer:
                     print(f"  picture: {answer['plot']}")
+    return 0
+
+
+def cmd_explain(args: argparse.Namespace) -> int:
+    from coordinator.explain import format_explanation, load_episode
+
+    episode = load_episode(args.episode)  # fail fast on a bad file, before a farm starts
+    with _client(args) as client:
+        bar = ProgressBar(str(args.episode))
+        try:
+            answer = client.explain(episode, samples=args.samples, seed=args.seed, backend=args.backend, progress=bar)
+        finally:
+            bar.close()
+    answer = {"episode_file": str(args.episode), **answer}
+    if args.plot is not None:
+        from .pictures import explanation_picture
+
+        answer["plot"] = str(explanation_picture(episode, answer, args.plot))
+    if args.json:
+        print(json.dumps(answer), flush=True)
+    else:
+        print(format_explanation(answer), flush=True)
+        if "plot" in answer:
+            print(f"  picture: {answer['plot']}")
     return 0
 
 

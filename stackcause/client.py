@@ -93,6 +93,30 @@ class Client:
             request["settings"] = settings
         return self.query("stability", request, progress=progress)
 
+    def explain(
+        self,
+        episode: dict[str, Any] | str | Path,
+        *,
+        samples: int = 1000,
+        seed: int = 0,
+        backend: str | None = None,
+        progress: ProgressCallback | None = None,
+        **options: Any,
+    ) -> dict[str, Any]:
+        """Why did the tower fall (or stand)? PN, PS, PNS per explanation variable (docs/explain.md).
+
+        ``episode`` is an episode object or the path of an episode file; ``options``
+        are the other request fields (``contrast_samples``, ``variables``, ``grid``, ...).
+        """
+        if isinstance(episode, (str, Path)):
+            import json
+
+            episode = json.loads(Path(episode).read_text())
+        request: dict[str, Any] = {"episode": episode, "samples": samples, "seed": seed, **options}
+        if backend is not None:
+            request["backend"] = backend
+        return self.query("explain", request, progress=progress)
+
     def status(self) -> dict[str, Any]:
         return self.query("status", {})
 

@@ -75,6 +75,66 @@ def draw_tower(
         ax_top.set_title("top view")
 
 
+def explanation_picture(episode: dict[str, Any], answer: dict[str, Any], path: str | Path) -> Path:
+    """PN/PS/PNS bars per cause with 95% intervals; the factual beside the counterfactual final tower of the top cause."""
+    from .tower import Tower, parse_block, parse_tower
+
+    plt = _pyplot()
+    causes = answer["causes"]
+    picture = answer.get("picture")
+    fig = plt.figure(figsize=(13, 4.8))
+    grid = fig.add_gridspec(1, 3, width_ratios=[1.6, 1, 1])
+    ax = fig.add_subplot(grid[0, 0])
+    width = 0.26
+    colours = {"pn": "tab:blue", "ps": "tab:orange", "pns": "tab:green"}
+    for k, name in enumerate(("pn", "ps", "pns")):
+        xs, ys, lo, hi = [], [], [], []
+        for i, c in enumerate(causes):
+            est = c[name]
+            if est["value"] is None:
+                continue
+            xs.append(i + (k - 1) * width)
+            ys.append(est["value"])
+            lo.append(max(0.0, est["value"] - est["ci"][0]))
+            hi.append(max(0.0, est["ci"][1] - est["value"]))
+        ax.bar(xs, ys, width, yerr=[lo, hi], capsize=3, color=colours[name], label=name.upper())
+    ax.set_xticks(range(len(causes)))
+    ax.set_xticklabels([c["variable"] for c in causes], rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("probability (95% interval)")
+    ax.set_title(f"causes, ranked by PNS ({answer['accepted']} consistent samples)", fontsize=10)
+    ax.legend(fontsize=8)
+    if picture is not None:
+        base = parse_tower(episode["tower"])
+        placed = parse_block(episode["block"], field="block", require_position=False)
+        blocks = base.blocks + (placed,)
+        for col, world in enumerate(("factual", "counterfactual")):
+            axw = fig.add_subplot(grid[0, 1 + col])
+            w = picture[world]
+            tower = Tower(tuple(b.with_pose(np.array(p)) for b, p in zip(blocks, w["final"])))
+            draw_tower(axw, None, tower, labels=[b.name for b in blocks], highlight=len(blocks) - 1)
+            start = Tower(tuple(b.with_pose(np.array(p)) for b, p in zip(blocks, w["initial"])))
+            for poly in block_outlines_xz(start):
+                closed = np.vstack([poly, poly[:1]]) * 100
+                axw.plot(closed[:, 0], closed[:, 1], color="grey", linestyle="--", linewidth=0.7)
+            what = "factual" if world == "factual" else f"{picture['variable']} at nominal"
+            axw.set_title(f"{what}: {'fell' if w['fell'] else 'stood'} (sample {picture['sample']})", fontsize=10)
+    summary = answer.get("summary", "")
+    fig.suptitle("\n".join(_wrap(summary, 150)[:3]), fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.88))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    import textwrap
+
+    return textwrap.wrap(text, width)
+
+
 def stability_picture(tower: Tower, answer: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
     """Side and top view with each block coloured by its probability of falling."""
     plt = _pyplot()

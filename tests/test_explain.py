@@ -1,0 +1,245 @@
+"""Counterfactual explanations: planted causes are found, PN matches numerical
+integration on the 1-D toy, the answer is independent of arrival order and
+worker count, and contradictory evidence is an error, not a number.
+
+Real MuJoCo throughout; sample counts are small, so the assertions are about
+which cause wins, not about the third digit."""
+
+from __future__ import annotations
+
+import copy
+import json
+import random
+
+import numpy as np
+import pytest
+
+from coordinator.explain import ExplainPlan, load_episode, parse_explain
+from coordinator.local import run_plan
+from coordinator.requests import Limits
+from stackcause import Client
+from stackcause.backends import create_backend
+from stackcause.errors import ContradictoryEvidence, InvalidInput, LimitExceeded
+
+CUBE = 0.05
+
+
+def cube(name: str, x: float = 0.0, level: int = 0, size: float = CUBE) -> dict:
+    return {"name": name, "size": [size] * 3, "mass": 0.1, "position": [x, 0.0, size / 2 + level * size]}
+
+
+def episode(blocks: list[dict], *, action_x: float = 0.0, sensor: float = 0.0, actuation: float = 0.0,
+            outcome: str = "fell", size: float = CUBE, sensor_y: float | None = None,
+            actuation_y: float | None = None, **extra) -> dict:
+    return {
+        "tower": {"blocks": blocks},
+        "sensor_noise": {"sigma_x_m": sensor, "sigma_y_m": sensor if sensor_y is None else sensor_y},
+        "actuation_noise": {"sigma_x_m": actuation, "sigma_y_m": actuation if actuation_y is None else actuation_y},
+        "block": {"name": "placed", "size": [size] * 3, "mass": 0.1, "friction": 0.5},
+        "action": {"x": action_x, "y": 0.0, "yaw": 0.0},
+        "outcome": outcome,
+        **extra,
+    }
+
+
+SMALL = {"grid": 0, "flip_top": 1, "flip_samples": 4, "flip_rounds": 3}
+
+
+@pytest.fixture(scope="module")
+def backend():
+    with create_backend("mujoco") as be:
+        yield be
+
+
+def explain(backend, ep: dict, **request) -> dict:
+    plan = ExplainPlan(parse_explain({"episode": ep, **request}, Limits()))
+    return run_plan(plan, backend)
+
+
+def by_variable(answer: dict) -> dict:
+    return {c["variable"]: c for c in answer["causes"]}
+
+
+# --- planted causes ---------------------------------------------------------------
+
+
+def test_large_actuation_noise_with_a_centred_command_ranks_actuation_first(backend):
+    ep = episode([cube("b0"), cube("b1", level=1)], actuation=0.02, sensor=0.0003)
+    answer = explain(backend, ep, samples=50, contrast_samples=30, **SMALL)
+    causes = by_variable(answer)
+    assert answer["top_cause"] == "actuation"
+    assert causes["actuation"]["pn"]["value"] >= 0.9
+    assert causes["action"]["trivial"] and causes["action"]["pn"]["value"] == 0.0  # already centred
+    assert answer["summary"].startswith("The tower most likely fell because the block was released")
+    assert answer["accepted"] == answer["effective_sample_size"] > 0
+
+
+def test_a_command_past_the_edge_with_no_noise_ranks_the_action_first(backend):
+    ep = episode([cube("base")], action_x=0.035)
+    answer = explain(backend, ep, samples=4, contrast_samples=4, **{**SMALL, "flip_rounds": 6})
+    causes = by_variable(answer)
+    assert answer["top_cause"] == "action"
+    assert causes["action"]["pn"]["value"] == 1.0 and causes["action"]["pns"]["value"] == 1.0
+    assert causes["actuation"]["trivial"] and causes["sensor"]["trivial"]
+    assert answer["top_separated"] is True
+    # The block tips once its centre passes the edge, 2.5 cm from the centre: 3.5 cm needs about 1 cm less.
+    flip = causes["action"]["flip"]
+    assert 0.022 <= flip["flips_below_m"]["median"] <= 0.027
+    assert "centred placement it would have stood" in answer["summary"]
+
+
+def test_a_misperceived_block_ranks_sensor_noise_first(backend):
+    # The base was seen at x = 0 but the sensor is poor: given that the centred
+    # placement fell, the base was really far from where it was seen.
+    ep = episode([cube("base")], sensor=0.02, actuation=0.0005)
+    answer = explain(backend, ep, samples=40, contrast_samples=30, **SMALL)
+    causes = by_variable(answer)
+    assert answer["top_cause"] == "sensor"
+    assert causes["sensor"]["pn"]["value"] >= 0.9
+    assert causes["sensor"]["value"]["magnitude_m"]["mean"] > 0.02  # abducted misperception beyond the 2.5 cm edge
+    assert "misperceived" in answer["summary"]
+
+
+# --- the 1-D toy against numerical integration --------------------------------------
+
+H, A, SS, SA = 0.02, 0.008, 0.003, 0.006  # half-width, commanded offset, sensor sd, actuation sd
+
+
+def toy_probabilities() -> dict[str, float]:
+    """P(fall) and PN of the action and of sensor noise by integrating over (Wa, Ws) on a grid."""
+    w = np.linspace(-8 * SA, 8 * SA, 1601)[:, None]
+    e = np.linspace(-8 * SS, 8 * SS, 801)[None, :]
+    density = np.exp(-0.5 * (w / SA) ** 2 - 0.5 * (e / SS) ** 2)
+    density /= density.sum()
+    fell = np.abs(A + w - e) > H  # the placed block's centre beyond the true base's edge
+    p_fell = float(density[fell].sum())
+    centred_stands = np.abs(w - e) < H
+    replanned_stands = np.broadcast_to(np.abs(A + w) < H, fell.shape)
+    return {
+        "p_fell": p_fell,
+        "pn_action": float(density[fell & centred_stands].sum()) / p_fell,
+        "pn_sensor": float(density[fell & replanned_stands].sum()) / p_fell,
+        "pn_actuation": float(density[fell & (np.abs(A - e) < H)].sum()) / p_fell,
+    }
+
+
+def test_pn_on_the_one_dimensional_toy_matches_numerical_integration(backend, examples_dir):
+    truth = toy_probabilities()
+    assert 0.03 < truth["p_fell"] < 0.045  # design.md: P(success) 0.963 at the command
+    ep = load_episode(examples_dir / "episode_toy.json")
+    answer = explain(backend, ep, samples=1200, contrast_samples=20, grid=0, flip_top=0)
+    causes = by_variable(answer)
+    assert answer["accepted"] >= 30
+    for var in ("action", "sensor", "actuation"):
+        lo, hi = causes[var]["pn"]["ci"]
+        assert lo <= truth[f"pn_{var}"] <= hi, (var, truth[f"pn_{var}"], causes[var]["pn"])
+
+
+# --- determinism --------------------------------------------------------------------
+
+
+def run_shuffled(plan: ExplainPlan, backend, seed: int) -> dict:
+    rng = random.Random(seed)
+    pending = list(plan.start().jobs)
+    answer = None
+    while answer is None:
+        job = pending.pop(rng.randrange(len(pending)))
+        step = plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings))
+        pending += step.jobs
+        answer = step.answer
+    return {**answer, "backend": backend.name}
+
+
+DET = episode([cube("b0"), cube("b1", x=0.004, level=1)], action_x=0.01, sensor=0.003, actuation=0.008)
+DET_REQUEST = {"samples": 40, "contrast_samples": 20, "grid": 3, "grid_samples": 8, "flip_samples": 3,
+               "flip_rounds": 2, "seed": 7}
+
+
+def test_the_answer_does_not_depend_on_the_order_results_arrive_in(backend):
+    request = parse_explain({"episode": DET, **DET_REQUEST}, Limits())
+    reference = run_plan(ExplainPlan(request, job_rollouts=7), backend)
+    shuffled = run_shuffled(ExplainPlan(request, job_rollouts=7), backend, seed=3)
+    assert shuffled == reference
+    assert reference["accepted"] > 0 and len(reference["causes"]) == 4  # actuation, sensor, action, block:b1
+
+
+# --- contradictory evidence and validation ------------------------------------------------
+
+
+def test_an_episode_that_cannot_happen_is_contradictory_evidence(backend):
+    ep = episode([cube("b0"), cube("b1", level=1)], outcome="fell")  # aligned, centred, no noise
+    with pytest.raises(ContradictoryEvidence) as info:
+        explain(backend, ep, samples=5, contrast_samples=5, grid=0)
+    assert "none of 5 samples" in info.value.message
+
+
+def test_a_logged_release_the_noise_model_cannot_produce_is_contradictory():
+    ep = episode([cube("base")], outcome="fell", evidence={"release_pose": {"x": 0.03, "y": 0.0}})
+    with pytest.raises(ContradictoryEvidence) as info:  # known before any rollout: the plan refuses to start
+        ExplainPlan(parse_explain({"episode": ep}, Limits()))
+    assert info.value.field == "episode.evidence.release_pose"
+
+
+def test_a_logged_release_pins_the_actuation_noise(backend):
+    ep = episode([cube("base")], action_x=0.005, actuation=0.01, outcome="fell",
+                 evidence={"release_pose": {"x": 0.032, "y": 0.0}})
+    answer = explain(backend, ep, samples=6, contrast_samples=6, **SMALL)
+    causes = by_variable(answer)
+    assert answer["accepted"] == 6  # a release 3.2 cm off a 2.5 cm half-width always falls
+    assert causes["actuation"]["value"]["mean"][0] == pytest.approx(0.027)
+    assert answer["top_cause"] == "actuation"
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"outcome": "wobbled"}, "episode.outcome"),
+        ({"action": {"x": "left", "y": 0}}, "episode.action.x"),
+        ({"action": {"x": 2.0, "y": 0}}, "episode.action"),
+        ({"block": {"size": [0.05, 0.05, -1], "mass": 0.1}}, "episode.block.size[2]"),
+        ({"actuation_noise": {"sigma_x_m": -1}}, "episode.actuation_noise.sigma_x_m"),
+        ({"evidence": {"final_poses": {"blocks": {"ghost": [0, 0, 0]}}}}, "episode.evidence.final_poses.blocks.ghost"),
+        ({"colour": "red"}, "episode.colour"),
+    ],
+)
+def test_episode_validation_names_the_field(change, field):
+    ep = {**episode([cube("base")]), **change}
+    with pytest.raises(InvalidInput) as info:
+        parse_explain({"episode": ep}, Limits())
+    assert info.value.field == field
+
+
+def test_sample_counts_over_the_limit_are_refused():
+    with pytest.raises(LimitExceeded) as info:
+        parse_explain({"episode": episode([cube("base")]), "samples": 10**6}, Limits())
+    assert info.value.field == "samples"
+
+
+def test_the_example_episodes_are_valid(examples_dir):
+    files = sorted(examples_dir.glob("episode_*.json"))
+    assert len(files) >= 3
+    for path in files:
+        load_episode(path)
+
+
+# --- the farm -----------------------------------------------------------------------------
+
+
+@pytest.mark.farm
+def test_one_and_two_farm_workers_give_the_in_process_answer(backend):
+    from coordinator.embedded import EmbeddedFarm
+
+    request = {"episode": DET, **DET_REQUEST}
+    reference = run_plan(ExplainPlan(parse_explain(copy.deepcopy(request), Limits())), backend)
+    answers = []
+    with EmbeddedFarm(workers=1, backend="mujoco") as farm:
+        with Client(farm.endpoint, timeout_s=120) as client:
+            answers.append(client.explain(DET, **{k: v for k, v in DET_REQUEST.items()}))
+            farm.add_worker()
+            assert farm.service.wait_for_workers(2, "mujoco", 60)
+            answers.append(client.explain(DET, **{k: v for k, v in DET_REQUEST.items()}))
+            with pytest.raises(ContradictoryEvidence):
+                client.explain(episode([cube("b0")], outcome="fell"), samples=3, contrast_samples=3, grid=0)
+    for answer in answers:
+        got = {k: v for k, v in answer.items() if k not in ("elapsed_s", "query_id")}
+        assert json.loads(json.dumps(got)) == json.loads(json.dumps(reference))
