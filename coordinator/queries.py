@@ -18,7 +18,14 @@ def explain_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
     return ExplainPlan(parse_explain(request, limits), job_rollouts=job_rollouts)
 
 
+def placement_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
+    from .placement import PlacementPlan, parse_placement
+
+    return PlacementPlan(parse_placement(request, limits), job_rollouts=job_rollouts)
+
+
 PLANNERS: dict[str, Callable[[Any, Limits, int], QueryPlan]] = {
     "stability": stability_plan,
+    "placement": placement_plan,
     "explain": explain_plan,
 }

@@ -68,6 +68,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PN/PS/PNS bars per cause, and the factual beside the counterfactual tower for the top cause")
     p.set_defaults(func=cmd_explain)
 
+    p = sub.add_parser("place", help="where should the next block go? P(stands | z0, do(A=a)) over a grid on the top face")
+    p.add_argument("tower", type=Path, metavar="TOWER.json")
+    p.add_argument("--block", type=Path, required=True, metavar="BLOCK.json", help="the next block: size, mass, friction")
+    p.add_argument("--grid", type=int, default=11, help="N x N candidate positions on the top face (default 11)")
+    p.add_argument("--threshold", type=float, default=0.9, help="P(stable) a candidate must reach (default 0.9)")
+    p.add_argument("--samples-per-candidate", type=int, default=100, metavar="N", help="per-candidate cap (default 100)")
+    p.add_argument("--sensor-sigma", type=float, default=0.002, metavar="METRES",
+                   help="standard deviation of every block's observed x and y (default 0.002)")
+    p.add_argument("--actuation-sigma", type=float, default=0.003, metavar="METRES",
+                   help="standard deviation of the executed placement's x and y (default 0.003)")
+    p.add_argument("--support", default=None, metavar="NAME", help="place on this block (default: the highest top)")
+    p.add_argument("--yaws", type=float, nargs="+", default=None, metavar="RADIANS",
+                   help="candidate yaws relative to the support block (default 0)")
+    p.add_argument("--strategy", choices=("centroid", "argmax"), default="centroid")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--exhaustive", action="store_true", help="sample every candidate to the cap (no adaptive stopping)")
+    _farm_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+                   help="heatmap of P(stable) over the grid beside the tower with the block at the chosen pose")
+    p.set_defaults(func=cmd_place)
+
     p = sub.add_parser("demo", help="the tour: predictions and pictures on the embedded farm")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for the pictures (default out/demo)")
     p.add_argument("--samples", type=int, default=300)
@@ -211,6 +233,45 @@ def cmd_explain(args: argparse.Namespace) -> int:
         print(json.dumps(answer), flush=True)
     else:
         print(format_explanation(answer), flush=True)
+        if "plot" in answer:
+            print(f"  picture: {answer['plot']}")
+    return 0
+
+
+def cmd_place(args: argparse.Namespace) -> int:
+    from coordinator.placement import format_placement
+
+    from .tower import load_tower
+
+    tower = load_tower(args.tower)  # fail fast on a bad file, before a farm starts
+    try:
+        block = json.loads(args.block.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise StackcauseError(f"cannot read the block file {args.block}: {exc}", field="block") from None
+    options: dict[str, Any] = {}
+    if args.support is not None:
+        options["support"] = args.support
+    if args.yaws is not None:
+        options["yaws"] = args.yaws
+    with _client(args) as client:
+        bar = ProgressBar(str(args.tower))
+        try:
+            answer = client.placement(
+                tower, block, grid=args.grid, threshold=args.threshold, samples_per_candidate=args.samples_per_candidate,
+                sensor_sigma_m=args.sensor_sigma, actuation_sigma_m=args.actuation_sigma, strategy=args.strategy,
+                seed=args.seed, exhaustive=args.exhaustive, backend=args.backend, progress=bar, **options,
+            )
+        finally:
+            bar.close()
+    answer = {"tower": str(args.tower), **answer}
+    if args.plot is not None:
+        from .pictures import placement_picture
+
+        answer["plot"] = str(placement_picture(tower, answer, args.plot, title=args.tower.name))
+    if args.json:
+        print(json.dumps(answer), flush=True)
+    else:
+        print(format_placement(answer), flush=True)
         if "plot" in answer:
             print(f"  picture: {answer['plot']}")
     return 0

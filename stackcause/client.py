@@ -117,6 +117,52 @@ class Client:
             request["backend"] = backend
         return self.query("explain", request, progress=progress)
 
+    def placement(
+        self,
+        tower: Tower | dict[str, Any] | str | Path,
+        block: dict[str, Any] | str | Path,
+        *,
+        grid: int = 11,
+        threshold: float = 0.9,
+        samples_per_candidate: int = 100,
+        sensor_sigma_m: float = 0.0,
+        sensor_sigma_yaw_rad: float = 0.0,
+        actuation_sigma_m: float = 0.0,
+        actuation_sigma_yaw_rad: float = 0.0,
+        strategy: str = "centroid",
+        seed: int = 0,
+        exhaustive: bool = False,
+        backend: str | None = None,
+        progress: ProgressCallback | None = None,
+        **options: Any,
+    ) -> dict[str, Any]:
+        """Where should the next block go? argmax_a P(stands | z0, do(A = a)) over a grid (docs/placement.md).
+
+        ``block`` is the next block (size, mass, friction; a dict or a JSON file);
+        ``options`` are the other request fields (``support``, ``yaws``, ``alpha``, ``settings``).
+        """
+        if isinstance(block, (str, Path)):
+            import json
+
+            block = json.loads(Path(block).read_text())
+        request: dict[str, Any] = {
+            "tower": _tower_dict(tower),
+            "block": block,
+            "grid": grid,
+            "threshold": threshold,
+            "samples_per_candidate": samples_per_candidate,
+            "sensor_noise": {"sigma_x_m": sensor_sigma_m, "sigma_y_m": sensor_sigma_m, "sigma_yaw_rad": sensor_sigma_yaw_rad},
+            "actuation_noise": {"sigma_x_m": actuation_sigma_m, "sigma_y_m": actuation_sigma_m,
+                                "sigma_yaw_rad": actuation_sigma_yaw_rad},
+            "strategy": strategy,
+            "seed": seed,
+            "exhaustive": exhaustive,
+            **options,
+        }
+        if backend is not None:
+            request["backend"] = backend
+        return self.query("placement", request, progress=progress)
+
     def status(self) -> dict[str, Any]:
         return self.query("status", {})
 

@@ -135,6 +135,82 @@ def _wrap(text: str, width: int) -> list[str]:
     return textwrap.wrap(text, width)
 
 
+def placement_tower(tower: Tower, answer: dict[str, Any]) -> Tower:
+    """The observed tower with the new block at the answer's chosen pose."""
+    from .tower import parse_block
+
+    ch = answer["chosen"]
+    block = parse_block({**answer["block"], "position": [ch["x"], ch["y"], ch["z"]], "orientation": ch["orientation"]})
+    return tower.with_block(block)
+
+
+def placement_picture(tower: Tower, answer: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
+    """Heatmap of P(stable) over the candidate grid beside side and top views with the block placed.
+
+    The heatmap is drawn in world x, y (cm) over the support's top face, cells laid
+    out in the support's frame; for several candidate yaws, the chosen yaw's grid.
+    Cleared candidates carry a white dot, the chosen position a red cross.
+    """
+    plt = _pyplot()
+    grid = answer["grid"]
+    n = grid["n"]
+    frame = grid["frame"]
+    hu, hv = frame["half_extents"]
+    c, s = np.cos(frame["yaw"]), np.sin(frame["yaw"])
+    cands = grid["candidates"]
+    chosen = answer["chosen"]
+    yaw_rel = min({g["yaw_rel"] for g in cands}, key=lambda y: abs((chosen["yaw"] - frame["yaw"]) - y))
+    sel = [g for g in cands if g["yaw_rel"] == yaw_rel]
+    p = np.array([g["p"] for g in sel]).reshape(n, n)  # rows: v, columns: u
+    edges_u = np.linspace(-hu, hu, n + 1)
+    edges_v = np.linspace(-hv, hv, n + 1)
+    uu, vv = np.meshgrid(edges_u, edges_v)
+    wx = (frame["x"] + uu * c - vv * s) * 100
+    wy = (frame["y"] + uu * s + vv * c) * 100
+
+    fig = plt.figure(figsize=(13, 4.8))
+    ax_heat = fig.add_subplot(1, 3, 1)
+    ax_side = fig.add_subplot(1, 3, 2)
+    ax_top = fig.add_subplot(1, 3, 3)
+    cmap = plt.get_cmap("RdYlGn")
+    mesh = ax_heat.pcolormesh(wx, wy, p, cmap=cmap, vmin=0.0, vmax=1.0, shading="flat")
+    fig.colorbar(mesh, ax=ax_heat, label="P(stable)", shrink=0.85)
+    support = tower.blocks[grid["support_index"]]
+    outline = block_outlines_xy(Tower((support,)))[0]
+    closed = np.vstack([outline, outline[:1]]) * 100
+    ax_heat.plot(closed[:, 0], closed[:, 1], color="black", linewidth=1.5, label=f"top face of {support.name}")
+    cleared = [g for g in sel if g["cleared"]]
+    if cleared:
+        ax_heat.scatter([g["x"] * 100 for g in cleared], [g["y"] * 100 for g in cleared], s=10, c="white",
+                        edgecolors="black", linewidths=0.4, label=f"cleared ({len(cleared)})", zorder=3)
+    ax_heat.plot(chosen["x"] * 100, chosen["y"] * 100, marker="x", color="red", markersize=14, markeredgewidth=3,
+                 label="chosen", zorder=4, linestyle="none")
+    ax_heat.set_aspect("equal")
+    ax_heat.set_xlabel("x (cm)")
+    ax_heat.set_ylabel("y (cm)")
+    ax_heat.set_title(f"P(stable), {n}x{n} grid, threshold {answer['threshold']:g}")
+    ax_heat.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, fontsize=7, frameon=False)
+
+    placed = placement_tower(tower, answer)
+    cmap_t = plt.get_cmap("tab10")
+    colours = [cmap_t(i % 10) for i in range(tower.n_blocks)] + ["red"]
+    draw_tower(ax_side, ax_top, placed, colours, highlight=placed.n_blocks - 1)
+    ax_top.plot(chosen["x"] * 100, chosen["y"] * 100, marker="x", color="black", markersize=8)
+    lo, hi = chosen["ci"]
+    what = "chosen" if answer["cleared"] else "NO candidate cleared; best"
+    fig.suptitle(
+        (title + ": " if title else "")
+        + f"{what} pose P(stands) = {chosen['p_stable']:.3f} [{lo:.3f}, {hi:.3f}] ({answer['strategy']}, "
+        f"{answer['rollouts']} rollouts, {'adaptive' if answer['adaptive'] else 'exhaustive'})"
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def stability_picture(tower: Tower, answer: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
     """Side and top view with each block coloured by its probability of falling."""
     plt = _pyplot()

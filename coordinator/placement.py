@@ -1,0 +1,729 @@
+"""Next-best block placement: argmax_a P(Y = stands | z0, do(A = a)) over a grid.
+
+The request names the observed tower, the next block and the noise. Candidates
+are an N x N grid of (x, y) positions over the top face of a support block (the
+block whose top is highest, unless the request names one), laid out in that
+block's own frame (cell centres, so N = 1 is the face's centre and no
+candidate sits on an edge), times optional candidate yaws relative to that
+frame. The new block is appended as the last block of the scene and released
+resting on whatever supports it (:func:`stackcause.geometry.settle_heights`).
+
+Common random numbers: sample k of *every* candidate uses the same sensor draw
+(the hidden true tower S0, ``sample_true_states`` at index k) and the same
+actuation draw (``ActuationNoise.draw(seed, "actuation", k, 1)`` added to the
+commanded x, y and yaw), so candidates are compared on paired samples and a
+candidate sampled to the cap has exactly the exhaustive estimate.
+
+Adaptive sampling (on unless ``exhaustive``): every candidate is judged only at
+fixed sample counts (the *looks*: 10, 20, 30, 50, 75, then doubling, then the
+cap) and only once all of its samples below that count have returned; results
+beyond a candidate's stop point are ignored. At a look with s stood of n the
+candidate is
+
+- decided exactly if the cap cannot change the verdict any more (s already at
+  the number of stood samples the cap needs, or too many falls to reach it);
+- *above* if the one-sided Clopper-Pearson lower bound at level ``alpha`` is at
+  or over the threshold, *below* if the upper bound is under it;
+- otherwise sampled on to the next look, up to the cap, where the estimate
+  itself decides (as in the exhaustive grid).
+
+Every decision is a function of one candidate's outcomes on a fixed prefix of
+its sample indices, so the answer does not depend on the order results arrive
+in, the number of workers, retries, or how candidates were packed into jobs.
+
+Then the strategy picks the pose:
+
+- ``centroid`` (the paper's): the centroid of the cleared candidates (of the
+  candidate yaw with most cleared candidates), evaluated again at the cap with
+  its own P(stable) and interval, since the cleared set need not be convex.
+- ``argmax``: every cleared candidate is sampled to the cap and the highest
+  estimate wins (ties: the one nearest the tied candidates' centroid).
+
+When no candidate clears the threshold the answer says so (``cleared`` empty,
+``reason``) and gives the best candidate: the candidates that could still be
+best (upper bound at or over the best lower bound) are sampled to the cap and
+the highest estimate wins.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from stackcause import geometry, stats
+from stackcause.errors import InvalidInput, LimitExceeded
+from stackcause.noise import ACTUATION_STREAM, ActuationNoise, SensorNoise, sample_true_states
+from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings
+from stackcause.tower import Block, Tower, parse_block
+
+from .plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
+from .requests import (
+    MAX_SEED,
+    Limits,
+    backend_field,
+    check_fields,
+    float_field,
+    int_field,
+    settings_field,
+    tower_field,
+)
+
+DEFAULT_GRID = 11
+DEFAULT_THRESHOLD = 0.9
+DEFAULT_SAMPLES_PER_CANDIDATE = 100
+DEFAULT_ALPHA = 0.05
+MAX_YAWS = 16
+FIRST_LOOKS = (10, 20, 30, 50, 75)
+STRATEGIES = ("centroid", "argmax")
+FIT_TOLERANCE_M = 1e-9
+
+
+@dataclass(frozen=True)
+class PlacementRequest:
+    tower: Tower
+    block: Block
+    support: str | None = None
+    grid: int = DEFAULT_GRID
+    yaws: tuple[float, ...] = (0.0,)
+    threshold: float = DEFAULT_THRESHOLD
+    samples_per_candidate: int = DEFAULT_SAMPLES_PER_CANDIDATE
+    strategy: str = "centroid"
+    exhaustive: bool = False
+    alpha: float = DEFAULT_ALPHA
+    seed: int = 0
+    sensor_noise: SensorNoise = field(default_factory=SensorNoise)
+    actuation_noise: ActuationNoise = field(default_factory=ActuationNoise)
+    backend: str | None = None
+    settings: SimSettings = field(default_factory=SimSettings)
+
+
+PLACEMENT_FIELDS = {
+    "v", "tower", "block", "support", "grid", "yaws", "threshold", "samples_per_candidate", "strategy",
+    "exhaustive", "alpha", "seed", "sensor_noise", "actuation_noise", "backend", "settings",
+}
+
+
+def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
+    """Validate a placement request; errors name the field and the limit."""
+    data = check_fields(data, PLACEMENT_FIELDS, {"tower", "block"})
+    tower = tower_field(data, limits)
+    block = parse_block(data.get("block"), field="block", require_position=False)
+    if "name" not in (data.get("block") or {}):
+        block = Block("placed", block.size_m, block.mass_kg, block.position_m, block.orientation_xyzw, block.friction)
+    if block.name in {b.name for b in tower.blocks}:
+        raise InvalidInput(f"the new block's name {block.name!r} is already a block of the tower", field="block.name")
+    if tower.n_blocks + 1 > limits.max_blocks:
+        raise LimitExceeded(
+            f"the tower and the new block make {tower.n_blocks + 1} blocks; the configured limit is {limits.max_blocks}",
+            field="tower.blocks",
+            limit=limits.max_blocks,
+        )
+    support = data.get("support")
+    if support is not None:
+        if not isinstance(support, str) or support not in {b.name for b in tower.blocks}:
+            raise InvalidInput(
+                f"must name a block of the tower ({', '.join(b.name for b in tower.blocks)}), got {support!r}",
+                field="support",
+            )
+    strategy = data.get("strategy", "centroid")
+    if strategy not in STRATEGIES:
+        raise InvalidInput(f"must be one of {', '.join(STRATEGIES)}, got {strategy!r}", field="strategy")
+    exhaustive = data.get("exhaustive", False)
+    if not isinstance(exhaustive, bool):
+        raise InvalidInput("must be a boolean", field="exhaustive")
+    yaws_data = data.get("yaws", [0.0])
+    if not isinstance(yaws_data, list) or not yaws_data:
+        raise InvalidInput("must be a non-empty list of yaw angles in radians", field="yaws")
+    if len(yaws_data) > MAX_YAWS:
+        raise LimitExceeded(f"{len(yaws_data)} candidate yaws is over the limit of {MAX_YAWS}", field="yaws", limit=MAX_YAWS)
+    yaws = []
+    for k, y in enumerate(yaws_data):
+        if isinstance(y, bool) or not isinstance(y, (int, float)) or not math.isfinite(y) or abs(y) > 2 * math.pi:
+            raise InvalidInput("must be a finite angle in radians within [-2pi, 2pi]", field=f"yaws[{k}]", limit=2 * math.pi)
+        yaws.append(float(y))
+    if len(set(yaws)) != len(yaws):
+        raise InvalidInput("candidate yaws must be distinct", field="yaws")
+    request = PlacementRequest(
+        tower=tower,
+        block=block,
+        support=support,
+        grid=int_field(data, "grid", DEFAULT_GRID, 1, limits.max_grid, limit_name="max_grid"),
+        yaws=tuple(yaws),
+        threshold=float_field(data, "threshold", DEFAULT_THRESHOLD, 0.0, 1.0),
+        samples_per_candidate=int_field(
+            data, "samples_per_candidate", DEFAULT_SAMPLES_PER_CANDIDATE, 1, limits.max_samples_per_candidate,
+            limit_name="max_samples_per_candidate",
+        ),
+        strategy=strategy,
+        exhaustive=exhaustive,
+        alpha=float_field(data, "alpha", DEFAULT_ALPHA, 1e-6, 0.5),
+        seed=int_field(data, "seed", 0, 0, MAX_SEED),
+        sensor_noise=SensorNoise.from_dict(data.get("sensor_noise"), "sensor_noise"),
+        actuation_noise=ActuationNoise.from_dict(data.get("actuation_noise"), "actuation_noise"),
+        backend=backend_field(data),
+        settings=settings_field(data),
+    )
+    CandidateGrid.build(request)  # the footprint check: fail at validation, not in the plan
+    return request
+
+
+# --- candidate geometry ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CandidateGrid:
+    """Commanded placements: world x, y, yaw and orientation per candidate."""
+
+    support: int
+    centre: np.ndarray  # (2,) the support's top-face centre
+    frame_yaw: float  # yaw of the support's first footprint axis
+    half_extents: tuple[float, float]  # of the support's top face along its axes
+    local: np.ndarray  # (G, 2) candidate offsets in the support frame (metres)
+    yaw_rel: np.ndarray  # (G,) candidate yaw relative to the support frame
+    xy: np.ndarray  # (G, 2) world
+    yaw: np.ndarray  # (G,) world yaw of the commanded placement
+    quat: np.ndarray  # (G, 4) commanded orientation of the new block
+    yaw_index: np.ndarray  # (G,) which of the request's yaws
+
+    @classmethod
+    def build(cls, req: PlacementRequest) -> "CandidateGrid":
+        tower = req.tower
+        tops = tower.poses[:, 2] + geometry.half_height(tower.sizes, tower.poses[:, 3:7])
+        if req.support is None:
+            # The highest top; among equal tops (within 0.1 mm) the last listed.
+            best = float(np.max(tops))
+            support = max(i for i in range(tower.n_blocks) if tops[i] >= best - 1e-4)
+        else:
+            support = [b.name for b in tower.blocks].index(req.support)
+        pose = tower.poses[support]
+        axes = geometry.footprint_axes(tower.sizes[support], pose[3:7])  # (2, 2) half-axes
+        hu, hv = float(np.linalg.norm(axes[0])), float(np.linalg.norm(axes[1]))
+        u_hat, v_hat = axes[0] / hu, axes[1] / hv
+        frame_yaw = math.atan2(u_hat[1], u_hat[0])
+        n = req.grid
+        steps = -1.0 + (2.0 * np.arange(n) + 1.0) / n  # cell centres in (-1, 1)
+        base_q = np.array(req.block.orientation_xyzw, dtype=float)
+        # "Too large for the top face": the block's footprint, in the best of its two
+        # alignments with the face, sticks out. Candidate yaws may then overhang.
+        b_axes = geometry.footprint_axes(np.array(req.block.size_m), base_q)
+        b_ext = sorted(float(np.linalg.norm(a)) for a in b_axes)
+        f_ext = sorted((hu, hv))
+        if b_ext[0] > f_ext[0] + FIT_TOLERANCE_M or b_ext[1] > f_ext[1] + FIT_TOLERANCE_M:
+            raise InvalidInput(
+                f"the block's footprint ({2 * b_ext[1] * 100:.1f} x {2 * b_ext[0] * 100:.1f} cm) does not fit the top "
+                f"face of {tower.blocks[support].name!r} ({2 * f_ext[1] * 100:.1f} x {2 * f_ext[0] * 100:.1f} cm)",
+                field="block.size",
+                limit=[2 * f_ext[1], 2 * f_ext[0]],
+            )
+        local, yaw_rel, yaw_index = [], [], []
+        for k, yaw in enumerate(req.yaws):
+            for j in range(n):  # v (rows)
+                for i in range(n):  # u (columns)
+                    local.append((steps[i] * hu, steps[j] * hv))
+                    yaw_rel.append(yaw)
+                    yaw_index.append(k)
+        local_arr = np.array(local, dtype=float)
+        yaw_rel_arr = np.array(yaw_rel, dtype=float)
+        xy = pose[:2][None, :] + local_arr[:, :1] * u_hat[None, :] + local_arr[:, 1:] * v_hat[None, :]
+        yaw_world = frame_yaw + yaw_rel_arr
+        quat = geometry.apply_yaw(np.broadcast_to(base_q, (len(local_arr), 4)), yaw_world)
+        return cls(support, pose[:2].copy(), frame_yaw, (hu, hv), local_arr, yaw_rel_arr, xy, yaw_world, quat,
+                   np.array(yaw_index))
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+    def to_local(self, xy: np.ndarray) -> np.ndarray:
+        c, s = math.cos(self.frame_yaw), math.sin(self.frame_yaw)
+        d = np.asarray(xy, dtype=float) - self.centre
+        return np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c])
+
+
+# --- the stopping rule ---------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=65536)
+def _binom_tail_ge(s: int, n: int, p: float) -> float:
+    """P(X >= s) for X ~ Binomial(n, p)."""
+    if s <= 0:
+        return 1.0
+    if s > n:
+        return 0.0
+    if p <= 0.0:
+        return 0.0
+    if p >= 1.0:
+        return 1.0
+    k = np.arange(s, n + 1)
+    logpmf = (
+        math.lgamma(n + 1) - np.array([math.lgamma(x + 1) + math.lgamma(n - x + 1) for x in k])
+        + k * math.log(p) + (n - k) * math.log1p(-p)
+    )
+    return float(np.exp(logpmf).sum())
+
+
+@functools.lru_cache(maxsize=65536)
+def clopper_pearson(s: int, n: int, alpha: float) -> tuple[float, float]:
+    """One-sided (1 - alpha) Clopper-Pearson bounds: (lower, upper) on p from s of n."""
+    if n <= 0:
+        return (0.0, 1.0)
+
+    def solve(f, target: float) -> float:  # f increasing in p; find p with f(p) = target
+        lo, hi = 0.0, 1.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if f(mid) < target:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    lower = 0.0 if s == 0 else (alpha ** (1.0 / n) if s == n else solve(lambda p: _binom_tail_ge(s, n, p), alpha))
+    upper = 1.0 if s == n else (1.0 - alpha ** (1.0 / n) if s == 0 else solve(lambda p: _binom_tail_ge(s + 1, n, p), 1.0 - alpha))
+    return (lower, upper)
+
+
+def looks_for(cap: int, exhaustive: bool) -> tuple[int, ...]:
+    """The fixed sample counts at which a candidate may be judged."""
+    if exhaustive:
+        return (cap,)
+    looks = [v for v in FIRST_LOOKS if v < cap]
+    v = looks[-1] * 2 if looks else cap
+    while v < cap:
+        looks.append(v)
+        v *= 2
+    looks.append(cap)
+    return tuple(looks)
+
+
+def stood_needed(threshold: float, cap: int) -> int:
+    """Stood samples out of ``cap`` for the estimate to clear the threshold."""
+    return max(0, math.ceil(threshold * cap - 1e-9))
+
+
+def judge(stood: int, n: int, cap: int, threshold: float, alpha: float) -> str | None:
+    """'above', 'below' or None (sample on), from ``stood`` of the first ``n`` samples."""
+    need = stood_needed(threshold, cap)
+    if stood >= need:
+        return "above"  # even all falls in the rest leave the cap's estimate at or over the threshold
+    if n - stood > cap - need:
+        return "below"  # the cap's estimate can no longer reach the threshold
+    if n >= cap:
+        return "above" if stood >= need else "below"
+    lower, upper = clopper_pearson(stood, n, alpha)
+    if lower >= threshold:
+        return "above"
+    if upper < threshold:
+        return "below"
+    return None
+
+
+# --- the plan ----------------------------------------------------------------------------
+
+
+@dataclass
+class _Candidate:
+    stood: np.ndarray  # (cap,) int8: 1 stood, 0 fell, -1 not known
+    live: np.ndarray  # (cap,) bool: the sample is in a job not yet returned
+    look: int = 0  # index of the next look to judge
+    used: int = 0  # samples the verdict (and the estimate) rest on
+    verdict: str | None = None  # 'above' | 'below' once decided
+    target: int = 0  # samples this candidate needs next (a look, or the cap once topped up)
+
+
+class PlacementPlan:
+    """The placement query as a pure state machine (see the module docstring).
+
+    ``lookahead`` schedules that many looks beyond the one being waited for, so
+    workers are not idle between looks; what a decided candidate no longer needs
+    is cancelled (or, if it already ran, ignored). Decisions never depend on it.
+    """
+
+    kind = "placement"
+
+    def __init__(self, request: PlacementRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, lookahead: int = 0):
+        self.request = request
+        self.backend = request.backend
+        self.job_rollouts = max(1, int(job_rollouts))
+        self.lookahead = max(0, int(lookahead))
+        self.grid = CandidateGrid.build(request)
+        self.cap = request.samples_per_candidate
+        self.looks = looks_for(self.cap, request.exhaustive)
+        tower = request.tower
+        self.scene = Scene(tower.scene.bodies + (BlockBody(request.block.name, request.block.size_m,
+                                                           request.block.mass_kg, request.block.friction),))
+        self.sizes = np.vstack([tower.sizes, np.array(request.block.size_m)[None, :]])
+        idx = np.arange(self.cap)
+        # The exogenous draws, shared by every candidate (common random numbers).
+        self._true_states = sample_true_states(tower.poses, tower.sizes, request.sensor_noise, request.seed, idx)
+        self._actuation = request.actuation_noise.draw(request.seed, ACTUATION_STREAM, idx, 1)[:, 0, :]
+        q = self._true_states[..., 3:7]
+        self._tower_tops = self._true_states[..., 2] + geometry.half_height(tower.sizes[None], q)
+        self._tower_axes = geometry.footprint_axes(tower.sizes[None], q)
+        self.cands: list[_Candidate] = [self._new_candidate() for _ in range(len(self.grid))]
+        self._extra: _Candidate | None = None  # the centroid, once known
+        self._extra_xy: np.ndarray | None = None
+        self._extra_quat: np.ndarray | None = None
+        self._extra_yaw = 0.0
+        self._jobs: dict[int, list[tuple[int, int, int]]] = {}  # key -> segments (candidate, lo, hi)
+        self._next_key = 0
+        self._planned = 0
+        self._done = 0
+
+    def _new_candidate(self) -> _Candidate:
+        return _Candidate(np.full(self.cap, -1, dtype=np.int8), np.zeros(self.cap, dtype=bool))
+
+    # -- poses ------------------------------------------------------------------------
+
+    def _command(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        if c < len(self.grid):
+            return self.grid.xy[c], self.grid.quat[c]
+        assert self._extra_xy is not None and self._extra_quat is not None
+        return self._extra_xy, self._extra_quat
+
+    def poses_for(self, c: int, lo: int, hi: int) -> np.ndarray:
+        """Initial states of samples [lo, hi) of candidate c: true tower + executed placement."""
+        return self._poses([(c, lo, hi)])
+
+    def _poses(self, segments: list[tuple[int, int, int]]) -> np.ndarray:
+        """Initial states of several segments at once, the new block dropped onto the true tower.
+
+        The sampled towers are settled already, so only the new block's height is
+        computed: the highest top among the blocks its footprint overlaps (or the
+        table), exactly what :func:`geometry.settle_heights` gives for the last block.
+        """
+        idx = np.concatenate([np.arange(lo, hi) for _, lo, hi in segments])
+        xy = np.concatenate([np.broadcast_to(self._command(c)[0], (hi - lo, 2)) for c, lo, hi in segments])
+        q = np.concatenate([np.broadcast_to(self._command(c)[1], (hi - lo, 4)) for c, lo, hi in segments])
+        wa = self._actuation[idx]
+        base = self._true_states[idx]
+        new = np.zeros((len(idx), 1, 7))
+        new[:, 0, 0:2] = xy + wa[:, 0:2]
+        new[:, 0, 3:7] = geometry.apply_yaw(q, wa[:, 2])
+        size = np.array(self.request.block.size_m)
+        axes = geometry.footprint_axes(size[None], new[:, 0, 3:7])
+        floor = np.zeros(len(idx))
+        for j in range(base.shape[1]):
+            depth = geometry.footprint_overlap_depth(new[:, 0, :2], axes, base[:, j, :2], self._tower_axes[idx, j])
+            floor = np.where(depth > geometry.OVERLAP_EPS_M, np.maximum(floor, self._tower_tops[idx, j]), floor)
+        new[:, 0, 2] = floor + geometry.half_height(size[None], new[:, 0, 3:7])
+        return np.concatenate([base, new], axis=1)
+
+    def nominal_z(self, xy: np.ndarray, q: np.ndarray) -> float:
+        tower = self.request.tower
+        new = np.concatenate([[xy[0], xy[1], 0.0], q])[None, :]
+        return float(geometry.settle_heights(self.sizes, np.vstack([tower.poses, new]))[-1, 2])
+
+    # -- jobs ---------------------------------------------------------------------------
+
+    def _cand(self, c: int) -> _Candidate:
+        if c < len(self.cands):
+            return self.cands[c]
+        assert self._extra is not None
+        return self._extra
+
+    def _schedule(self, c: int, upto: int, segments: list[tuple[int, int, int]]) -> None:
+        """Ask for every sample below ``upto`` that is neither known nor in a live job."""
+        cand = self._cand(c)
+        missing = (cand.stood[:upto] < 0) & ~cand.live[:upto]
+        k = 0
+        while k < upto:
+            if not missing[k]:
+                k += 1
+                continue
+            j = k
+            while j < upto and missing[j]:
+                j += 1
+            segments.append((c, k, j))
+            cand.live[k:j] = True
+            k = j
+
+    def _pack(self, segments: list[tuple[int, int, int]]) -> list[RolloutJob]:
+        """Segments (of one or several candidates) into jobs of at most ``job_rollouts``."""
+        jobs: list[RolloutJob] = []
+        current: list[tuple[int, int, int]] = []
+        size = 0
+
+        def flush() -> None:
+            nonlocal current, size
+            if not current:
+                return
+            poses = self._poses(current)
+            key = self._next_key
+            self._next_key += 1
+            self._jobs[key] = list(current)
+            jobs.append(RolloutJob(key, self.scene, poses, self.request.settings, tag=tuple(current)))
+            self._planned += size
+            current, size = [], 0
+
+        for c, lo, hi in segments:
+            while lo < hi:
+                take = min(hi - lo, self.job_rollouts - size)
+                current.append((c, lo, lo + take))
+                size += take
+                lo += take
+                if size >= self.job_rollouts:
+                    flush()
+        flush()
+        return jobs
+
+    # -- the protocol ---------------------------------------------------------------------
+
+    def start(self) -> Step:
+        segments: list[tuple[int, int, int]] = []
+        for c, cand in enumerate(self.cands):
+            cand.target = self.looks[0]
+            self._schedule(c, self._ahead(cand), segments)
+        return Step(jobs=self._pack(segments))
+
+    def _ahead(self, cand: _Candidate) -> int:
+        return self.looks[min(len(self.looks) - 1, cand.look + self.lookahead)]
+
+    def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
+        segments = self._jobs.pop(job.key, None)
+        if segments is None:
+            return Step()  # a duplicate, or a job cancelled after it ran
+        row = 0
+        touched: list[int] = []
+        for c, lo, hi in segments:
+            cand = self._cand(c)
+            m = hi - lo
+            cand.stood[lo:hi] = np.where(outcomes.fell[row:row + m], 0, 1)
+            cand.live[lo:hi] = False
+            row += m
+            if c not in touched:
+                touched.append(c)
+        self._done += row
+        new_segments: list[tuple[int, int, int]] = []
+        for c in sorted(touched):
+            self._advance(c, new_segments)
+        step = Step(jobs=self._pack(new_segments), cancel=self._cancellable())
+        if not self._jobs:
+            more = self._next_phase()
+            step.jobs.extend(more)
+            if not more:
+                step.answer = self.answer()
+        return step
+
+    def _known(self, cand: _Candidate) -> int:
+        """Length of the prefix of samples whose outcomes are all in."""
+        unknown = np.flatnonzero(cand.stood < 0)
+        return int(unknown[0]) if unknown.size else self.cap
+
+    def _advance(self, c: int, segments: list[tuple[int, int, int]]) -> None:
+        """Judge candidate c at every look its complete prefix now covers; schedule what it needs next."""
+        cand = self._cand(c)
+        known = self._known(cand)
+        if c >= len(self.cands) or cand.verdict is not None:
+            # The centroid, or a decided candidate being topped up to the cap.
+            if known >= cand.target:
+                cand.used = cand.target
+                if c < len(self.cands) and cand.used >= self.cap:
+                    stood = int(cand.stood[: self.cap].sum())
+                    cand.verdict = judge(stood, self.cap, self.cap, self.request.threshold, self.request.alpha)
+            return
+        while cand.verdict is None and self.looks[cand.look] <= known:
+            n = self.looks[cand.look]
+            stood = int(cand.stood[:n].sum())
+            cand.verdict = judge(stood, n, self.cap, self.request.threshold, self.request.alpha)
+            cand.used = n
+            cand.look += 1  # judge() always decides at the cap, so this never runs past the last look
+        if cand.verdict is None:
+            cand.target = self.looks[cand.look]
+            self._schedule(c, self._ahead(cand), segments)
+
+    def _cancellable(self) -> list[int]:
+        """Live jobs whose every segment lies beyond what its candidate still needs."""
+        out = []
+        for key, segments in self._jobs.items():
+            if all(self._cand(c).verdict is not None and lo >= self._cand(c).target for c, lo, hi in segments):
+                out.append(key)
+        for key in out:
+            for c, lo, hi in self._jobs.pop(key):
+                self._cand(c).live[lo:hi] = False
+        return out
+
+    # -- after the grid is judged ---------------------------------------------------------
+
+    def cleared(self) -> list[int]:
+        return [c for c, cand in enumerate(self.cands) if cand.verdict == "above"]
+
+    def _estimate(self, cand: _Candidate) -> tuple[int, int]:
+        n = cand.used
+        return int(cand.stood[:n].sum()), n
+
+    def _next_phase(self) -> list[RolloutJob]:
+        """Top-ups to the cap and the centroid evaluation; [] when the answer is ready."""
+        segments: list[tuple[int, int, int]] = []
+        cleared = self.cleared()
+        if self.request.strategy == "argmax" and cleared:
+            wanted = cleared
+        elif not cleared:
+            wanted = self._contenders()
+        else:
+            wanted = []
+        for c in wanted:
+            cand = self.cands[c]
+            if cand.used < self.cap:
+                cand.target = self.cap
+                self._schedule(c, self.cap, segments)
+        if segments:
+            return self._pack(segments)
+        if self.request.strategy == "centroid" and cleared and self._extra_xy is None:
+            yaw_k = self._centroid_yaw(cleared)
+            members = [c for c in cleared if self.grid.yaw_index[c] == yaw_k]
+            self._extra_xy = self.grid.xy[members].mean(axis=0)
+            self._extra_quat = self.grid.quat[members[0]]
+            self._extra_yaw = float(self.grid.yaw[members[0]])
+            self._extra = self._new_candidate()
+            self._extra.target = self.cap
+            self._schedule(len(self.cands), self.cap, segments)
+            return self._pack(segments)
+        return []
+
+    def _centroid_yaw(self, cleared: list[int]) -> int:
+        counts = np.bincount(self.grid.yaw_index[cleared], minlength=len(self.request.yaws))
+        return int(np.argmax(counts))  # most cleared candidates; ties: the first listed yaw
+
+    def _contenders(self) -> list[int]:
+        """Candidates that could still be the best: upper bound at or over the best lower bound."""
+        alpha = self.request.alpha
+        bounds = [clopper_pearson(*self._estimate(cand), alpha) for cand in self.cands]
+        best_lower = max(lo for lo, _ in bounds)
+        return [c for c, (_, hi) in enumerate(bounds) if hi >= best_lower]
+
+    def _best(self, among: list[int]) -> int:
+        p = np.array([self._estimate(self.cands[c])[0] / max(1, self.cands[c].used) for c in among])
+        top = [among[i] for i in np.flatnonzero(p == p.max())]
+        if len(top) == 1:
+            return top[0]
+        centre = self.grid.local[top].mean(axis=0)
+        d = np.linalg.norm(self.grid.local[top] - centre, axis=1)
+        return top[int(np.argmin(np.round(d, 12)))]  # nearest the tied set's centroid; ties: the lower index
+
+    # -- answer ---------------------------------------------------------------------------
+
+    def progress(self) -> tuple[int, int]:
+        return self._done, max(self._planned, self._done)
+
+    def _candidate_dict(self, c: int) -> dict[str, Any]:
+        cand = self.cands[c]
+        stood, n = self._estimate(cand)
+        lo, hi = stats.wilson_interval(stood, n)
+        return {
+            "x": float(self.grid.xy[c, 0]),
+            "y": float(self.grid.xy[c, 1]),
+            "yaw": float(self.grid.yaw[c]),
+            "u": float(self.grid.local[c, 0]),
+            "v": float(self.grid.local[c, 1]),
+            "yaw_rel": float(self.grid.yaw_rel[c]),
+            "p": stood / n if n else float("nan"),
+            "ci": [lo, hi],
+            "samples": n,
+            "cleared": cand.verdict == "above",
+        }
+
+    def answer(self) -> dict[str, Any]:
+        req = self.request
+        grid = [self._candidate_dict(c) for c in range(len(self.cands))]
+        cleared = self.cleared()
+        out: dict[str, Any] = {
+            "query": "placement",
+            "strategy": req.strategy,
+            "threshold": req.threshold,
+            "cleared": cleared,
+            "seed": req.seed,
+            "samples_per_candidate": self.cap,
+            "adaptive": not req.exhaustive,
+            "alpha": req.alpha,
+            "looks": list(self.looks),
+            "sensor_noise": req.sensor_noise.to_dict(),
+            "actuation_noise": req.actuation_noise.to_dict(),
+            "block": req.block.to_dict(),
+        }
+        if cleared and req.strategy == "centroid":
+            cand = self._extra
+            assert cand is not None
+            stood, n = int(cand.stood[:self.cap].sum()), self.cap
+            xy, q = self._extra_xy, self._extra_quat
+            source = "centroid"
+        else:
+            c = self._best(cleared if cleared else list(range(len(self.cands))))
+            stood, n = self._estimate(self.cands[c])
+            xy, q = self.grid.xy[c], self.grid.quat[c]
+            source = f"candidate {c}"
+        assert xy is not None and q is not None
+        local = self.grid.to_local(xy)
+        lo, hi = stats.wilson_interval(stood, n)
+        yaw = self._extra_yaw if source == "centroid" else float(self.grid.yaw[int(source.split()[1])])
+        chosen = {
+            "x": float(xy[0]), "y": float(xy[1]), "yaw": yaw, "z": self.nominal_z(xy, q),
+            "u": float(local[0]), "v": float(local[1]),
+            "orientation": [float(v) for v in q],
+            "p_stable": stood / n, "ci": [lo, hi], "samples": n, "source": source,
+        }
+        out["chosen"] = chosen
+        out["p_stable"] = chosen["p_stable"]
+        out["ci"] = chosen["ci"]
+        if not cleared:
+            best = max(grid, key=lambda g: g["p"])["p"]
+            out["reason"] = (
+                f"no candidate cleared the threshold {req.threshold:g} (best P(stable) = {best:.3f}); "
+                "the chosen pose is the best candidate, not a safe placement"
+            )
+        elif req.strategy == "centroid" and chosen["p_stable"] < req.threshold:
+            out["note"] = (
+                f"the centroid of the cleared candidates has P(stable) = {chosen['p_stable']:.3f}, under the "
+                "threshold: the cleared set is not convex"
+            )
+        rollouts = sum(c["samples"] for c in grid) + (self.cap if source == "centroid" else 0)
+        out["rollouts"] = rollouts
+        out["rollouts_exhaustive"] = len(grid) * self.cap + (self.cap if source == "centroid" else 0)
+        support = req.tower.blocks[self.grid.support]
+        out["grid"] = {
+            "n": req.grid,
+            "yaws": list(req.yaws),
+            "support": support.name,
+            "support_index": self.grid.support,
+            "frame": {
+                "x": float(self.grid.centre[0]), "y": float(self.grid.centre[1]), "yaw": self.grid.frame_yaw,
+                "half_extents": list(self.grid.half_extents),
+            },
+            "candidates": grid,
+        }
+        return out
+
+
+def format_placement(answer: dict[str, Any]) -> str:
+    """The answer as a few lines for a terminal."""
+    ch = answer["chosen"]
+    lo, hi = ch["ci"]
+    grid = answer["grid"]
+    where = f"on {grid['support']!r}"
+    lines = []
+    head = answer.get("tower", "placement")
+    if answer["cleared"]:
+        lines.append(
+            f"{head}: place at x = {ch['x'] * 100:+.2f} cm, y = {ch['y'] * 100:+.2f} cm, yaw = {ch['yaw']:+.3f} rad, "
+            f"z = {ch['z'] * 100:.2f} cm ({where}, {ch['source']})"
+        )
+    else:
+        lines.append(f"{head}: NO candidate cleared the threshold {answer['threshold']:g}")
+        lines.append(f"  {answer['reason']}")
+        lines.append(
+            f"  best candidate: x = {ch['x'] * 100:+.2f} cm, y = {ch['y'] * 100:+.2f} cm, yaw = {ch['yaw']:+.3f} rad ({where})"
+        )
+    lines.append(f"  P(stands) = {ch['p_stable']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]  ({ch['samples']} samples)")
+    if "note" in answer:
+        lines.append(f"  note: {answer['note']}")
+    n_cand = len(grid["candidates"])
+    mode = "adaptive" if answer["adaptive"] else "exhaustive"
+    lines.append(
+        f"  {len(answer['cleared'])}/{n_cand} candidates cleared {answer['threshold']:g} ({answer['strategy']}); "
+        f"{answer['rollouts']} rollouts ({mode}; exhaustive {answer['rollouts_exhaustive']}), "
+        f"{answer.get('backend', '?')}, seed {answer['seed']}, {answer.get('elapsed_s', 0):.2f} s"
+    )
+    return "\n".join(lines)
