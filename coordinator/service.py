@@ -123,6 +123,7 @@ class CoordinatorService:
         key = str(sample.key_expr)
         parsed = protocol.parse_worker_token(key)
         if parsed is None:
+            log.warning("ignoring liveliness token %s: not a stackcause worker token", key)
             return
         worker_id, backend, capacity = parsed
         now = self.clock()
@@ -228,8 +229,11 @@ class CoordinatorService:
             try:
                 if reply.ok is not None:
                     result = protocol.decode_result(reply.ok.payload.to_bytes())
-                    if result.job_id == ins.job_id:
+                    if result.job_id == ins.job_id and result.worker_id == ins.worker_id:
                         box["outcomes"] = result.outcomes
+                    elif "outcomes" not in box:
+                        box["error"] = {"code": "bad_result", "message": f"result for job {result.job_id} from "
+                                        f"{result.worker_id!r}, sent {ins.job_id} to {ins.worker_id!r}"}
                 else:
                     body = reply.err.payload.to_bytes()
                     try:

@@ -346,7 +346,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     connect = args.connect or conf.connect
     listen = args.listen or conf.listen
     zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
-                                    lease_ms=conf.lease_ms, shared_memory=conf.shared_memory)
+                                    lease_ms=conf.lease_ms, shared_memory=conf.shared_memory, overrides=conf.zenoh)
     with zenoh.open(zconf) as session:
         worker = Worker(session, backend, threads=threads, backend_options=conf.backend_options).start()
         print(f"worker {worker.worker_id}: backend {backend}, {threads} thread(s)", file=sys.stderr, flush=True)
@@ -369,7 +369,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if not listen and not connect:
         listen = ["tcp/127.0.0.1:7447"]
     zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
-                                    shared_memory=conf.shared_memory)
+                                    shared_memory=conf.shared_memory, overrides=conf.zenoh)
     with zenoh.open(zconf) as session:
         service = CoordinatorService(session, conf.coordinator).start()
         where = ", ".join(listen or connect)

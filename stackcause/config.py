@@ -9,6 +9,8 @@ Worker::
     zenoh_config = "worker.json5"   # optional: TLS, credentials (zenoh's own format)
     [backend_options]           # passed to the backend plugin
     timestep_s = 0.002
+    [zenoh.transport.link.tls]  # optional: zenoh settings in this file, so one file is enough
+    root_ca_certificate = "certs/ca.pem"
 
 Coordinator::
 
@@ -21,7 +23,10 @@ Coordinator::
     [limits]                    # coordinator.requests.Limits fields
     max_samples = 20000
 
-Relative paths inside a file are relative to that file.
+Relative paths inside a file are relative to that file. A ``[zenoh]`` table holds
+zenoh settings by their paths (nested tables or quoted ``"a/b/c"`` keys); they
+win over ``zenoh_config``, and its certificate, key and dictionary file paths
+are relative to the TOML file too.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ class WorkerConfig:
     shared_memory: bool | None = None
     zenoh_config: str | None = None
     backend_options: dict[str, Any] = field(default_factory=dict)
+    zenoh: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -56,6 +62,24 @@ class CoordinatorFileConfig:
     listen: list[str] = field(default_factory=list)
     shared_memory: bool | None = None
     zenoh_config: str | None = None
+    zenoh: dict[str, Any] = field(default_factory=dict)
+
+
+_PATH_SETTINGS = ("_certificate", "_private_key", "_file")
+
+
+def _flatten(table: dict[str, Any], base: Path, prefix: str = "") -> dict[str, Any]:
+    """``{"transport": {"link": {"tls": {...}}}}`` -> ``{"transport/link/tls/...": ...}``."""
+    flat: dict[str, Any] = {}
+    for key, value in table.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, base, path + "/"))
+        elif isinstance(value, str) and path.endswith(_PATH_SETTINGS):
+            flat[path] = str((base / value).resolve())
+        else:
+            flat[path] = value
+    return flat
 
 
 def _read(path: Path | None) -> dict[str, Any]:
@@ -70,6 +94,8 @@ def _read(path: Path | None) -> dict[str, Any]:
         raise InvalidInput(f"{path} is not valid TOML: {exc}", field="config") from None
     if data.get("zenoh_config"):
         data["zenoh_config"] = str((Path(path).parent / data["zenoh_config"]).resolve())
+    if isinstance(data.get("zenoh"), dict):
+        data["zenoh"] = _flatten(data["zenoh"], Path(path).parent)
     return data
 
 

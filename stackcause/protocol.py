@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,14 +47,28 @@ def worker_token_key(worker_id: str, backend: str, capacity: int) -> str:
     return f"{WORKERS_PREFIX}/{worker_id}/{backend}/{capacity}"
 
 
+MAX_WORKER_CAPACITY = 256
+_NAME_CHUNK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+
+
 def parse_worker_token(key: str) -> tuple[str, str, int] | None:
+    """``(id, backend, capacity)`` of a worker's token, or None for anything else.
+
+    Zenoh's access control decides *who* may declare tokens under
+    ``stackcause/workers/**`` but not what the chunks say, so this also refuses
+    ids and backends that are not plain names (a ``*`` id would turn the job key
+    into a wildcard reaching every worker) and capacities outside
+    1..MAX_WORKER_CAPACITY (a huge one would draw every job to one token).
+    """
     parts = key.split("/")
     if len(parts) != 5 or "/".join(parts[:2]) != WORKERS_PREFIX:
         return None
-    try:
-        return parts[2], parts[3], int(parts[4])
-    except ValueError:
+    worker_id, backend, capacity = parts[2], parts[3], parts[4]
+    if not (_NAME_CHUNK.fullmatch(worker_id) and _NAME_CHUNK.fullmatch(backend) and capacity.isdigit()):
         return None
+    if not 1 <= int(capacity) <= MAX_WORKER_CAPACITY:
+        return None
+    return worker_id, backend, int(capacity)
 
 
 def worker_jobs_key(worker_id: str) -> str:

@@ -48,7 +48,7 @@ def test_a_third_party_backend_installs_through_the_entry_point_group(tmp_path, 
         import numpy as np
         from stackcause.backends import BackendType
         from stackcause.hookspecs import hookimpl
-        from stackcause.physics import PhysicsBackend
+        from stackcause.physics import PhysicsBackend, RolloutOutcomes
 
         class AlwaysStands(PhysicsBackend):
             name = "always-stands"
