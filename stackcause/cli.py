@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+import numpy as np
+
 from . import config as configfile
 from .errors import StackcauseError
 
@@ -277,34 +279,88 @@ def cmd_place(args: argparse.Namespace) -> int:
     return 0
 
 
-DEMO_TOWERS = ("tower5.json", "leaning3.json", "toppling.json", "bridge.json", "mixed.json")
+DEMO_TOWER = "offset_top.json"
+DEMO_BLOCK = "block.json"
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Predict the example towers under sensor noise and draw them."""
-    from .pictures import stability_picture
-    from .tower import load_tower
+    """The tour on one tower: will it stand, where should the next block go, why did a slip topple it."""
+    from coordinator.explain import format_explanation
+    from coordinator.placement import format_placement
+
+    from .geometry import settle_heights
+    from .pictures import explanation_picture, placement_picture, stability_picture
+    from .tower import Block, load_tower
 
     examples = Path(__file__).resolve().parent.parent / "examples"
-    args.out.mkdir(parents=True, exist_ok=True)
+    tower = load_tower(examples / DEMO_TOWER)
+    block = json.loads((examples / DEMO_BLOCK).read_text())
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    sensor, actuation = 0.002, 0.003
     started = time.monotonic()
-    print(f"stackcause demo: {args.samples} samples per tower, sensor noise 3 mm, "
-          f"{'coordinator at ' + ', '.join(args.connect) if args.connect else 'embedded farm'}", flush=True)
+    where = "coordinator at " + ", ".join(args.connect) if args.connect else "an embedded farm"
+    print(f"stackcause demo on {where}: examples/{DEMO_TOWER}, sensor noise {sensor * 1000:g} mm, "
+          f"actuation noise {actuation * 1000:g} mm, seed {args.seed}\n", flush=True)
     with _client(args) as client:
-        for name in DEMO_TOWERS:
-            tower = load_tower(examples / name)
-            bar = ProgressBar(name)
-            try:
-                answer = client.stability(tower, samples=args.samples, seed=args.seed, sensor_sigma_m=0.003,
-                                          backend=args.backend, progress=bar)
-            finally:
-                bar.close()
-            answer = {"tower": f"examples/{name}", **answer}
-            picture = stability_picture(tower, answer, args.out / f"stability-{Path(name).stem}.png",
-                                        title=f"{name}: P(stands) = {answer['p_stable']:.3f}")
-            print(format_stability(answer))
-            print(f"  picture: {picture}", flush=True)
-    print(f"done in {time.monotonic() - started:.1f} s; pictures in {args.out}/")
+        # 1. Will it stand? P(Y | z0, do(A = NULL)).
+        answer = client.stability(tower, samples=args.samples, seed=args.seed, sensor_sigma_m=sensor,
+                                  backend=args.backend, progress=ProgressBar("stability"))
+        answer = {"tower": f"examples/{DEMO_TOWER}", **answer}
+        print("1. Will the tower stand?")
+        print(format_stability(answer))
+        title = f"{DEMO_TOWER}: P(stands) = {answer['p_stable']:.3f}"
+        print(f"  picture: {stability_picture(tower, answer, out / '1-stability.png', title=title)}\n", flush=True)
+
+        # 2. Where should the next block go? Threshold-centroid over a grid on the top face.
+        placement = client.placement(tower, block, grid=9, samples_per_candidate=60, threshold=0.9,
+                                     sensor_sigma_m=sensor, actuation_sigma_m=actuation, seed=args.seed,
+                                     backend=args.backend, progress=ProgressBar("placement"))
+        placement = {"tower": f"examples/{DEMO_TOWER}", **placement}
+        print("2. Where should the next block go?")
+        print(format_placement(placement))
+        print(f"  picture: {placement_picture(tower, placement, out / '2-placement.png', title=DEMO_TOWER)}\n",
+              flush=True)
+
+        # 3. A shaky gripper (sd 1.2 cm) slips: release the block further right until the physics says it falls.
+        shaky = 0.012
+        chosen = placement["chosen"]
+        slip, released = None, None
+        for slip_m in (0.015, 0.02, 0.025, 0.03, 0.035):
+            pose = np.array([chosen["x"] + slip_m, chosen["y"], 0.0, *chosen["orientation"]])
+            placed = Block(block.get("name", "next"), tuple(block["size"]), float(block["mass"]),
+                           (0.0, 0.0, 0.0), friction=float(block.get("friction", 0.5)))
+            world = tower.with_block(placed)
+            poses = np.vstack([tower.poses, pose])
+            world = world.with_poses(settle_heights(world.sizes, poses))
+            check = client.stability(world, samples=1, seed=args.seed, backend=args.backend)
+            if check["p_stable"] == 0.0:
+                slip, released = slip_m, pose
+                break
+        if slip is None:
+            print("3. No slip up to 3.5 cm toppled this tower; nothing to explain.")
+        else:
+            episode = {
+                "name": "demo-slip",
+                "description": f"the gripper released the block {slip * 100:.1f} cm right of the command",
+                "tower": tower.to_dict(),
+                "sensor_noise": {"sigma_x_m": sensor, "sigma_y_m": sensor},
+                "actuation_noise": {"sigma_x_m": shaky, "sigma_y_m": shaky},
+                "block": block,
+                "action": {"x": chosen["x"], "y": chosen["y"], "yaw": chosen["yaw"]},
+                "outcome": "fell",
+                "evidence": {"release_pose": {"x": float(released[0]), "y": float(released[1]),
+                                              "yaw": chosen["yaw"], "sigma_m": 0.0005}},
+            }
+            (out / "3-episode.json").write_text(json.dumps(episode, indent=1))
+            explanation = client.explain(episode, samples=300, seed=args.seed, grid=3, backend=args.backend,
+                                         progress=ProgressBar("explain"))
+            print(f"3. A shaky gripper (actuation sd {shaky * 100:.1f} cm) released the block {slip * 100:.1f} cm right "
+                  "of the command and the tower fell. Why?")
+            print(format_explanation(explanation))
+            print(f"  episode: {out / '3-episode.json'}")
+            print(f"  picture: {explanation_picture(episode, explanation, out / '3-explanation.png')}\n", flush=True)
+    print(f"done in {time.monotonic() - started:.1f} s; pictures in {out}/")
     return 0
 
 
