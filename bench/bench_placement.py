@@ -8,6 +8,13 @@ next block a 5 cm cube), an N x N grid (default 11) with a per-candidate cap
 and the exhaustive plan (every candidate to the cap) in-process on MuJoCo, and
 for the 5-block tower also through the embedded farm (2 workers). Prints one
 line per run and whether the decisions (cleared set, chosen pose) matched.
+
+The adaptive plan runs with convex imputation (the default) and, with
+``--impute none`` added to the modes, without. Per tower it also reports the
+imputation check against the exhaustive run of the same seed: how many imputed
+outcomes differ from the simulated ones ("violations"), and how many simulated
+falls in the exhaustive grid lie inside the convex hull of the same sample's
+stood candidates ("hull conflicts": what would make any convex imputation wrong).
 """
 
 from __future__ import annotations
@@ -37,11 +44,11 @@ def tower(offsets):
         for k, dx in enumerate(offsets)]})
 
 
-def request(n_blocks, grid, cap, exhaustive):
+def request(n_blocks, grid, cap, exhaustive, impute="convex"):
     return {
         "tower": tower(TOWERS[n_blocks]).to_dict(),
         "block": {"name": "next", "size": [CUBE] * 3, "mass": 0.1},
-        "grid": grid, "samples_per_candidate": cap, "seed": 7, "exhaustive": exhaustive,
+        "grid": grid, "samples_per_candidate": cap, "seed": 7, "exhaustive": exhaustive, "impute": impute,
         "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
         "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003},
     }
@@ -72,30 +79,41 @@ def main(argv=None) -> int:
     ap.add_argument("--cap", type=int, default=100)
     ap.add_argument("--blocks", type=int, nargs="+", default=None)
     ap.add_argument("--json", type=str, default=None, metavar="FILE", help="also write the figures as JSON")
+    ap.add_argument("--impute", nargs="+", default=["convex"], choices=["convex", "none"],
+                    help="adaptive modes to run against the exhaustive grid")
     args = ap.parse_args(argv)
     grid, cap = (7, 40) if args.quick else (args.grid, args.cap)
     sizes = args.blocks or ([2, 5] if args.quick else [2, 3, 5, 10])
     rows = []
     print(f"placement: {grid}x{grid} grid, cap {cap}, sensor 2 mm, actuation 3 mm, threshold 0.9, mujoco in-process")
-    print(f"{'blocks':>6} {'adaptive':>9} {'exhaust.':>9} {'ratio':>6} {'t_adapt':>8} {'t_exh':>7} {'t ratio':>7} "
-          f"{'cleared':>7} match")
+    print(f"{'blocks':>6} {'impute':>6} {'adaptive':>9} {'exhaust.':>9} {'ratio':>6} {'t_adapt':>8} {'t_exh':>7} "
+          f"{'t ratio':>7} {'cleared':>7} match {'imputed':>7} {'violations':>10} {'hull conflicts':>14}")
     with create_backend("mujoco") as backend:
         for n in sizes:
             out = {}
-            for ex in (False, True):
-                plan = PlacementPlan(parse_placement(request(n, grid, cap, ex), Limits()))
+            for mode in [*args.impute, "exhaustive"]:
+                ex = mode == "exhaustive"
+                plan = PlacementPlan(parse_placement(request(n, grid, cap, ex, "none" if ex else mode), Limits()))
                 t0 = time.perf_counter()
                 answer, sims = simulated(plan, backend)
-                out[ex] = (answer, sims, time.perf_counter() - t0)
-            (a, sa, ta), (e, se, te) = out[False], out[True]
-            match = a["cleared"] == e["cleared"] and a["chosen"] == e["chosen"]
-            row = {"blocks": n, "where": "in-process", "grid": grid, "cap": cap, "adaptive_rollouts": a["rollouts"],
-                   "adaptive_simulated": sa, "exhaustive_rollouts": e["rollouts"], "rollout_ratio": sa / se,
-                   "adaptive_s": ta, "exhaustive_s": te, "time_ratio": ta / te, "cleared": len(a["cleared"]),
-                   "decision_matched": match, "chosen_p": a["p_stable"]}
-            rows.append(row)
-            print(f"{n:>6} {sa:>9} {se:>9} {sa / se:>6.3f} {ta:>7.2f}s {te:>6.1f}s {ta / te:>7.3f} "
-                  f"{len(a['cleared']):>7} {match}", flush=True)
+                out[mode] = (answer, sims, time.perf_counter() - t0, plan)
+            e, se, te, eplan = out["exhaustive"]
+            for mode in args.impute:
+                a, sa, ta, aplan = out[mode]
+                match = a["cleared"] == e["cleared"] and a["chosen"] == e["chosen"]
+                imputed = (aplan._known_mat >= 0) & (aplan._sim < 0)
+                violations = int((aplan._known_mat[imputed] != eplan._sim[imputed]).sum())
+                row = {"blocks": n, "where": "in-process", "impute": mode, "grid": grid, "cap": cap,
+                       "adaptive_rollouts": a["rollouts"], "adaptive_simulated": sa, "exhaustive_rollouts": e["rollouts"],
+                       "rollout_ratio": sa / se, "adaptive_s": ta, "exhaustive_s": te, "time_ratio": ta / te,
+                       "cleared": len(a["cleared"]), "decision_matched": match, "chosen_p": a["p_stable"],
+                       "imputed_outcomes": int(imputed.sum()), "imputation_violations": violations,
+                       "hull_conflicts_exhaustive": e["imputation_conflicts"],
+                       "exhaustive_falls": int((eplan._sim == 0).sum())}
+                rows.append(row)
+                print(f"{n:>6} {mode:>6} {sa:>9} {se:>9} {sa / se:>6.3f} {ta:>7.2f}s {te:>6.1f}s {ta / te:>7.3f} "
+                      f"{len(a['cleared']):>7} {match!s:>5} {int(imputed.sum()):>7} {violations:>10} "
+                      f"{e['imputation_conflicts']:>7}/{row['exhaustive_falls']}", flush=True)
     if not args.no_farm and 5 in sizes:
         from coordinator.embedded import EmbeddedFarm
         from stackcause import Client
@@ -109,11 +127,11 @@ def main(argv=None) -> int:
         (a, ta), (e, te) = out[False], out[True]
         match = a["cleared"] == e["cleared"] and a["chosen"] == e["chosen"]
         row = {"blocks": 5, "where": "embedded farm, 2 workers", "grid": grid, "cap": cap,
-               "adaptive_rollouts": a["rollouts"], "exhaustive_rollouts": e["rollouts"],
-               "rollout_ratio": a["rollouts"] / e["rollouts"], "adaptive_s": ta, "exhaustive_s": te,
+               "adaptive_rollouts": a["rollouts_simulated"], "exhaustive_rollouts": e["rollouts_simulated"],
+               "rollout_ratio": a["rollouts_simulated"] / e["rollouts_simulated"], "adaptive_s": ta, "exhaustive_s": te,
                "time_ratio": ta / te, "cleared": len(a["cleared"]), "decision_matched": match, "chosen_p": a["p_stable"]}
         rows.append(row)
-        print(f"farm 5 blocks, 2 workers: adaptive {a['rollouts']} rollouts {ta:.2f} s, exhaustive {e['rollouts']} "
+        print(f"farm 5 blocks, 2 workers: adaptive {a['rollouts_simulated']} rollouts {ta:.2f} s, exhaustive {e['rollouts_simulated']} "
               f"rollouts {te:.1f} s; rollout ratio {row['rollout_ratio']:.3f}, time ratio {row['time_ratio']:.3f}, "
               f"decision matched {match}", flush=True)
     if args.json:

@@ -79,6 +79,7 @@ DEFAULT_ALPHA = 0.05
 MAX_YAWS = 16
 FIRST_LOOKS = (10, 20, 30, 50, 75)
 STRATEGIES = ("centroid", "argmax")
+IMPUTE_MODES = ("convex", "none")
 FIT_TOLERANCE_M = 1e-9
 
 
@@ -93,17 +94,21 @@ class PlacementRequest:
     samples_per_candidate: int = DEFAULT_SAMPLES_PER_CANDIDATE
     strategy: str = "centroid"
     exhaustive: bool = False
+    impute: str = "convex"
     alpha: float = DEFAULT_ALPHA
     seed: int = 0
     sensor_noise: SensorNoise = field(default_factory=SensorNoise)
     actuation_noise: ActuationNoise = field(default_factory=ActuationNoise)
     backend: str | None = None
     settings: SimSettings = field(default_factory=SimSettings)
+    candidates: tuple[tuple[float, float], ...] | None = None  # explicit (u, v) in the support frame, instead of the grid
 
+
+MAX_CANDIDATES = 256
 
 PLACEMENT_FIELDS = {
-    "v", "tower", "block", "support", "grid", "yaws", "threshold", "samples_per_candidate", "strategy",
-    "exhaustive", "alpha", "seed", "sensor_noise", "actuation_noise", "backend", "settings",
+    "v", "tower", "block", "support", "grid", "candidates", "yaws", "threshold", "samples_per_candidate", "strategy",
+    "exhaustive", "impute", "alpha", "seed", "sensor_noise", "actuation_noise", "backend", "settings",
 }
 
 
@@ -135,6 +140,9 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
     exhaustive = data.get("exhaustive", False)
     if not isinstance(exhaustive, bool):
         raise InvalidInput("must be a boolean", field="exhaustive")
+    impute = data.get("impute", "convex")
+    if impute not in IMPUTE_MODES:
+        raise InvalidInput(f"must be one of {', '.join(IMPUTE_MODES)}, got {impute!r}", field="impute")
     yaws_data = data.get("yaws", [0.0])
     if not isinstance(yaws_data, list) or not yaws_data:
         raise InvalidInput("must be a non-empty list of yaw angles in radians", field="yaws")
@@ -147,6 +155,7 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
         yaws.append(float(y))
     if len(set(yaws)) != len(yaws):
         raise InvalidInput("candidate yaws must be distinct", field="yaws")
+    candidates = _candidates_field(data)
     request = PlacementRequest(
         tower=tower,
         block=block,
@@ -160,15 +169,36 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
         ),
         strategy=strategy,
         exhaustive=exhaustive,
+        impute="none" if exhaustive else impute,
         alpha=float_field(data, "alpha", DEFAULT_ALPHA, 1e-6, 0.5),
         seed=int_field(data, "seed", 0, 0, MAX_SEED),
         sensor_noise=SensorNoise.from_dict(data.get("sensor_noise"), "sensor_noise"),
         actuation_noise=ActuationNoise.from_dict(data.get("actuation_noise"), "actuation_noise"),
         backend=backend_field(data),
         settings=settings_field(data),
+        candidates=candidates,
     )
     CandidateGrid.build(request)  # the footprint check: fail at validation, not in the plan
     return request
+
+
+def _candidates_field(data: dict[str, Any]) -> tuple[tuple[float, float], ...] | None:
+    """Optional explicit candidate positions [[u, v], ...] (metres, support frame), replacing the grid."""
+    raw = data.get("candidates")
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or not raw:
+        raise InvalidInput("must be a non-empty list of [u, v] offsets in metres in the support's frame", field="candidates")
+    if len(raw) > MAX_CANDIDATES:
+        raise LimitExceeded(f"{len(raw)} candidates is over the limit of {MAX_CANDIDATES}", field="candidates",
+                            limit=MAX_CANDIDATES)
+    out = []
+    for k, c in enumerate(raw):
+        if (not isinstance(c, list) or len(c) != 2
+                or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in c)):
+            raise InvalidInput("must be [u, v], two finite numbers in metres", field=f"candidates[{k}]")
+        out.append((float(c[0]), float(c[1])))
+    return tuple(out)
 
 
 # --- candidate geometry ------------------------------------------------------------
@@ -219,13 +249,22 @@ class CandidateGrid:
                 field="block.size",
                 limit=[2 * f_ext[1], 2 * f_ext[0]],
             )
+        if req.candidates is not None:
+            positions = list(req.candidates)
+            for k, (u, v) in enumerate(positions):
+                if abs(u) > hu + FIT_TOLERANCE_M or abs(v) > hv + FIT_TOLERANCE_M:
+                    raise InvalidInput(
+                        f"candidate ({u:.4f}, {v:.4f}) m is off the top face of {tower.blocks[support].name!r} "
+                        f"(|u| <= {hu:.4f}, |v| <= {hv:.4f})", field=f"candidates[{k}]", limit=[hu, hv],
+                    )
+        else:
+            positions = [(steps[i] * hu, steps[j] * hv) for j in range(n) for i in range(n)]  # rows v, columns u
         local, yaw_rel, yaw_index = [], [], []
         for k, yaw in enumerate(req.yaws):
-            for j in range(n):  # v (rows)
-                for i in range(n):  # u (columns)
-                    local.append((steps[i] * hu, steps[j] * hv))
-                    yaw_rel.append(yaw)
-                    yaw_index.append(k)
+            for uv in positions:
+                local.append(uv)
+                yaw_rel.append(yaw)
+                yaw_index.append(k)
         local_arr = np.array(local, dtype=float)
         yaw_rel_arr = np.array(yaw_rel, dtype=float)
         xy = pose[:2][None, :] + local_arr[:, :1] * u_hat[None, :] + local_arr[:, 1:] * v_hat[None, :]
@@ -321,6 +360,82 @@ def judge(stood: int, n: int, cap: int, threshold: float, alpha: float) -> str |
     return None
 
 
+# --- per-sample convexity (imputation) ---------------------------------------------------
+#
+# For one sample k (one true tower S0 and one actuation draw Wa, shared by every
+# candidate) the static centre-of-mass rule makes the set of commanded positions
+# where the tower stands convex, for a fixed yaw. Candidates of one yaw sit on an
+# integer lattice (column i, row j) that is an affine image of their positions, so
+# convexity is tested exactly in integer lattice coordinates:
+#
+# - stood: x lies in the convex hull of the positions simulated as stood;
+# - fell: some position c simulated as fell lies in conv(stood positions + x),
+#   i.e. x is beyond c on a ray from the stood hull through c.
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def lattice_hull(points: np.ndarray) -> np.ndarray:
+    """Counter-clockwise hull vertices of integer points (collinear points dropped)."""
+    pts = sorted(set(map(tuple, np.asarray(points, dtype=np.int64).tolist())))
+    if len(pts) <= 2:
+        return np.array(pts, dtype=np.int64).reshape(-1, 2)
+
+    def cross(o: tuple, a: tuple, b: tuple) -> int:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[tuple] = []
+    for q in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], q) <= 0:
+            lower.pop()
+        lower.append(q)
+    upper: list[tuple] = []
+    for q in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], q) <= 0:
+            upper.pop()
+        upper.append(q)
+    hull = lower[:-1] + upper[:-1]
+    return np.array(hull if len(hull) >= 2 else pts[:1], dtype=np.int64).reshape(-1, 2)
+
+
+def in_hull(hull: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Which integer points x (m, 2) lie in the convex hull with vertices ``hull`` (boundary included)."""
+    x = np.asarray(x, dtype=np.int64).reshape(-1, 2)
+    if len(hull) == 0:
+        return np.zeros(len(x), dtype=bool)
+    if len(hull) == 1:
+        return np.all(x == hull[0], axis=1)
+    if len(hull) == 2:
+        a, b = hull
+        d = b - a
+        return (_cross(d, x - a) == 0) & ((x - a) @ d >= 0) & ((x - b) @ (-d) >= 0)
+    inside = np.ones(len(x), dtype=bool)
+    for i in range(len(hull)):
+        a, b = hull[i], hull[(i + 1) % len(hull)]
+        inside &= _cross(b - a, x - a) >= 0
+    return inside
+
+
+def in_shadow(hull: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Points x (other than c) with c in conv(hull + x): beyond c as seen from the hull (c outside it)."""
+    x = np.asarray(x, dtype=np.int64).reshape(-1, 2)
+    d = c[None, :] - hull  # directions from the hull's vertices through c
+    cr = _cross(d[:, None, :], d[None, :, :])  # cr[i, j] = cross(d_i, d_j)
+    right = np.flatnonzero(np.all(cr >= 0, axis=1))  # every other direction counter-clockwise of it
+    left = np.flatnonzero(np.all(cr <= 0, axis=1))
+    if not len(right) or not len(left):
+        return np.zeros(len(x), dtype=bool)
+    dr, dl = d[right[0]], d[left[0]]
+    v = x - c[None, :]
+    out = (_cross(dr, v) >= 0) & (_cross(v, dl) >= 0) & np.any(v != 0, axis=1)
+    if _cross(dr, dl) == 0:  # one direction: a ray, not a line
+        out &= v @ dr > 0
+    return out
+
+
+
 # --- the plan ----------------------------------------------------------------------------
 
 
@@ -363,7 +478,18 @@ class PlacementPlan:
         q = self._true_states[..., 3:7]
         self._tower_tops = self._true_states[..., 2] + geometry.half_height(tower.sizes[None], q)
         self._tower_axes = geometry.footprint_axes(tower.sizes[None], q)
-        self.cands: list[_Candidate] = [self._new_candidate() for _ in range(len(self.grid))]
+        n_grid = len(self.grid)
+        self.convex = request.impute == "convex" and not request.exhaustive
+        # Outcomes known per (candidate, sample): simulated or imputed; candidates' rows are views.
+        self._known_mat = np.full((n_grid, self.cap), -1, dtype=np.int8)
+        self._sim = np.full((n_grid, self.cap), -1, dtype=np.int8)  # simulated only
+        cell = np.arange(n_grid) % (request.grid * request.grid)
+        self._lattice = np.stack([cell % request.grid, cell // request.grid], axis=1).astype(np.int64)
+        self._groups = [np.flatnonzero(self.grid.yaw_index == y) for y in range(len(request.yaws))]
+        self._dirty: set[int] = set()  # samples with simulated outcomes not yet used for imputation
+        self.cands: list[_Candidate] = [
+            _Candidate(self._known_mat[c], np.zeros(self.cap, dtype=bool)) for c in range(n_grid)
+        ]
         self._extra: _Candidate | None = None  # the centroid, once known
         self._extra_xy: np.ndarray | None = None
         self._extra_quat: np.ndarray | None = None
@@ -476,7 +602,10 @@ class PlacementPlan:
         segments: list[tuple[int, int, int]] = []
         for c, cand in enumerate(self.cands):
             cand.target = self.looks[0]
-            self._schedule(c, self._ahead(cand), segments)
+            if not self.convex:
+                self._schedule(c, self._ahead(cand), segments)
+        if self.convex:
+            return self._wave_step()
         return Step(jobs=self._pack(segments))
 
     def _ahead(self, cand: _Candidate) -> int:
@@ -493,16 +622,24 @@ class PlacementPlan:
             m = hi - lo
             cand.stood[lo:hi] = np.where(outcomes.fell[row:row + m], 0, 1)
             cand.live[lo:hi] = False
+            if c < len(self.cands):
+                self._sim[c, lo:hi] = cand.stood[lo:hi]
+                self._dirty.update(range(lo, hi))
             row += m
             if c not in touched:
                 touched.append(c)
         self._done += row
+        if self.convex:
+            # Waves: nothing is judged or imputed until every job of the wave is in, so
+            # the state after a wave is a function of the wave's outcomes alone.
+            return self._wave_step() if not self._jobs else Step()
         new_segments: list[tuple[int, int, int]] = []
         for c in sorted(touched):
             self._advance(c, new_segments)
         step = Step(jobs=self._pack(new_segments), cancel=self._cancellable())
         if not self._jobs:
             more = self._next_phase()
+            assert more is not None
             step.jobs.extend(more)
             if not more:
                 step.answer = self.answer()
@@ -530,10 +667,12 @@ class PlacementPlan:
             stood = int(cand.stood[:n].sum())
             cand.verdict = judge(stood, n, self.cap, self.request.threshold, self.request.alpha)
             cand.used = n
+            cand.target = n  # a later pass over a decided candidate must not reset ``used`` to an older look
             cand.look += 1  # judge() always decides at the cap, so this never runs past the last look
         if cand.verdict is None:
             cand.target = self.looks[cand.look]
-            self._schedule(c, self._ahead(cand), segments)
+            if not self.convex:
+                self._schedule(c, self._ahead(cand), segments)
 
     def _cancellable(self) -> list[int]:
         """Live jobs whose every segment lies beyond what its candidate still needs."""
@@ -546,6 +685,137 @@ class PlacementPlan:
                 self._cand(c).live[lo:hi] = False
         return out
 
+    # -- imputation (impute = "convex") ------------------------------------------------------
+
+    def _wave_step(self) -> Step:
+        """Impute, judge, and ask for the next wave of simulations (or finish)."""
+        while True:
+            self._impute()
+            for c in range(len(self.cands)):
+                self._advance(c, [])
+            if self._extra is not None:
+                self._advance(len(self.cands), [])
+            segments = self._probes()
+            if segments:
+                return Step(jobs=self._pack(segments))
+            more = self._next_phase()
+            if more is None:
+                continue
+            if more:
+                return Step(jobs=more)
+            return Step(answer=self.answer())
+
+    def _impute(self) -> None:
+        """Fill unknown outcomes that per-sample convexity implies from the simulated ones."""
+        for k in sorted(self._dirty):
+            for cols in self._groups:
+                sim = self._sim[cols, k]
+                stood = cols[sim == 1]
+                unknown = cols[self._known_mat[cols, k] < 0]
+                if not len(stood) or not len(unknown):
+                    continue
+                hull = lattice_hull(self._lattice[stood])
+                inside = in_hull(hull, self._lattice[unknown])
+                self._known_mat[unknown[inside], k] = 1
+                rest = unknown[~inside]
+                for c in cols[sim == 0]:
+                    if not len(rest):
+                        break
+                    at = self._lattice[c]
+                    if in_hull(hull, at[None, :])[0]:
+                        continue  # a convexity conflict: counted in the answer, never used
+                    beyond = in_shadow(hull, at, self._lattice[rest])
+                    self._known_mat[rest[beyond], k] = 0
+                    rest = rest[~beyond]
+        self._dirty.clear()
+
+    def _probes(self) -> list[tuple[int, int, int]]:
+        """The next wave: per sample, simulations that bisect toward the needed unknown outcomes.
+
+        Needed: outcomes below each open candidate's target that are neither
+        simulated nor imputed. Per sample and yaw, with no stood outcome yet, the
+        anchor (the unknown candidate with the best Laplace estimate so far, ties:
+        nearest the grid's centre, then the lower index) is simulated; if the sample
+        has fallen wherever it was tried and nothing stood, its needed outcomes are
+        simulated directly. Otherwise the needed candidates likely to stand (Laplace
+        estimate >= 0.5) ask for the vertices of their convex hull (if those stand,
+        all of them are imputed), and each needed candidate u unlikely to stand asks
+        for the lattice midpoint between u and its nearest known-stood candidate (u
+        itself when that midpoint is already known or is that neighbour), so that a
+        fall there is imputed for the candidates beyond it.
+        """
+        n = self.request.grid
+        need = np.zeros_like(self._known_mat, dtype=bool)
+        for c, cand in enumerate(self.cands):
+            if cand.verdict is None or cand.used < cand.target:
+                need[c, : cand.target] = self._known_mat[c, : cand.target] < 0
+        if not need.any():
+            return []
+        known = self._known_mat >= 0
+        n_known = known.sum(axis=1)
+        p_hat = ((self._known_mat == 1).sum(axis=1) + 1.0) / (n_known + 2.0)
+        centre = (n - 1) / 2.0
+        probe = np.zeros_like(need)
+        for k in np.flatnonzero(need.any(axis=0)):
+            for cols in self._groups:
+                wanted = cols[need[cols, k]]
+                if not len(wanted):
+                    continue
+                col_known = self._known_mat[cols, k]
+                stood = cols[col_known == 1]
+                if not len(stood):
+                    if np.any(self._sim[cols, k] == 0):
+                        probe[wanted, k] = True
+                        continue
+                    open_ = cols[col_known < 0]
+                    dist = np.abs(self._lattice[open_] - centre).sum(axis=1)
+                    order = np.lexsort((open_, dist, -p_hat[open_]))
+                    probe[open_[order[0]], k] = True
+                    continue
+                likely = wanted[p_hat[wanted] >= 0.5]
+                if len(likely):
+                    # Expand: the extreme points of the likely-stand set; if they stand, the hull imputes the rest.
+                    ext = lattice_hull(self._lattice[likely])
+                    probe[cols[0] + ext[:, 1] * n + ext[:, 0], k] = True
+                unlikely = wanted[p_hat[wanted] < 0.5]
+                if len(unlikely):
+                    # Bisect from the stood side, so that a fall there is imputed beyond it.
+                    lat_s, lat_u = self._lattice[stood], self._lattice[unlikely]
+                    d2 = ((lat_u[:, None, :] - lat_s[None, :, :]) ** 2).sum(axis=2)
+                    near = lat_s[np.argmin(d2, axis=1)]
+                    mid = near + np.trunc((lat_u - near) / 2.0).astype(np.int64)
+                    mid_c = cols[0] + mid[:, 1] * n + mid[:, 0]
+                    direct = (self._known_mat[mid_c, k] >= 0) | np.all(mid == near, axis=1)
+                    probe[np.where(direct, unlikely, mid_c), k] = True
+        segments: list[tuple[int, int, int]] = []
+        for c in range(len(self.cands)):
+            ks = np.flatnonzero(probe[c])
+            if not len(ks):
+                continue
+            breaks = np.flatnonzero(np.diff(ks) > 1)
+            starts = np.concatenate([[0], breaks + 1])
+            ends = np.concatenate([breaks, [len(ks) - 1]])
+            for a, b in zip(starts, ends):
+                segments.append((c, int(ks[a]), int(ks[b]) + 1))
+                self.cands[c].live[ks[a]:ks[b] + 1] = True
+        return segments
+
+    def imputation_counts(self) -> dict[str, int]:
+        """Outcomes the estimates rest on, simulated vs imputed; convexity conflicts among the simulated."""
+        simulated = imputed = 0
+        for c, cand in enumerate(self.cands):
+            used = self._sim[c, : cand.used] >= 0
+            simulated += int(used.sum())
+            imputed += int(cand.used - used.sum())
+        conflicts = 0
+        for k in range(self.cap):
+            for cols in self._groups:
+                sim = self._sim[cols, k]
+                stood, fell = cols[sim == 1], cols[sim == 0]
+                if len(stood) and len(fell):
+                    conflicts += int(in_hull(lattice_hull(self._lattice[stood]), self._lattice[fell]).sum())
+        return {"simulated": simulated, "imputed": imputed, "conflicts": conflicts}
+
     # -- after the grid is judged ---------------------------------------------------------
 
     def cleared(self) -> list[int]:
@@ -555,7 +825,7 @@ class PlacementPlan:
         n = cand.used
         return int(cand.stood[:n].sum()), n
 
-    def _next_phase(self) -> list[RolloutJob]:
+    def _next_phase(self) -> list[RolloutJob] | None:
         """Top-ups to the cap and the centroid evaluation; [] when the answer is ready."""
         segments: list[tuple[int, int, int]] = []
         cleared = self.cleared()
@@ -565,11 +835,16 @@ class PlacementPlan:
             wanted = self._contenders()
         else:
             wanted = []
+        topped = False
         for c in wanted:
             cand = self.cands[c]
             if cand.used < self.cap:
                 cand.target = self.cap
-                self._schedule(c, self.cap, segments)
+                topped = True
+                if not self.convex:
+                    self._schedule(c, self.cap, segments)
+        if self.convex and topped:
+            return None  # the waves fill the top-ups in (imputing what they can)
         if segments:
             return self._pack(segments)
         if self.request.strategy == "centroid" and cleared and self._extra_xy is None:
@@ -681,10 +956,20 @@ class PlacementPlan:
             )
         rollouts = sum(c["samples"] for c in grid) + (self.cap if source == "centroid" else 0)
         out["rollouts"] = rollouts
+        out["impute"] = req.impute
+        counts = self.imputation_counts()
+        extra_sims = self.cap if source == "centroid" else 0
+        out["outcomes"] = {"simulated": counts["simulated"], "imputed": counts["imputed"]}
+        # Rollouts run: in the convex mode every simulated outcome (probes that no estimate
+        # rests on included); otherwise what the estimates rest on (lookahead extras that
+        # were cancelled or ignored depend on timing and are not counted here).
+        out["rollouts_simulated"] = int((self._sim >= 0).sum()) + extra_sims if self.convex else rollouts
+        out["imputation_conflicts"] = counts["conflicts"]
         out["rollouts_exhaustive"] = len(grid) * self.cap + (self.cap if source == "centroid" else 0)
         support = req.tower.blocks[self.grid.support]
         out["grid"] = {
-            "n": req.grid,
+            "n": req.grid if req.candidates is None else None,
+            "explicit": req.candidates is not None,
             "yaws": list(req.yaws),
             "support": support.name,
             "support_index": self.grid.support,

@@ -13,7 +13,15 @@ import numpy as np
 import pytest
 
 from coordinator.local import run_plan
-from coordinator.placement import PlacementPlan, clopper_pearson, judge, parse_placement
+from coordinator.placement import (
+    PlacementPlan,
+    clopper_pearson,
+    in_hull,
+    in_shadow,
+    judge,
+    lattice_hull,
+    parse_placement,
+)
 from coordinator.requests import Limits
 from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput, LimitExceeded
@@ -92,24 +100,72 @@ def generated_towers():
     return towers
 
 
-def test_adaptive_and_exhaustive_give_the_same_decision(mujoco):
+@pytest.mark.parametrize("impute", ["convex", "none"])
+def test_adaptive_and_exhaustive_give_the_same_decision(mujoco, impute):
     total_adaptive = total_exhaustive = 0
     for tower in generated_towers():
-        req = request(tower, grid=3, samples_per_candidate=40)
+        req = request(tower, grid=3, samples_per_candidate=40, impute=impute)
         adaptive = place(mujoco, req)
         exhaustive = place(mujoco, {**req, "exhaustive": True})
         assert decision(adaptive) == decision(exhaustive)
+        assert exhaustive["impute"] == "none" and exhaustive["outcomes"]["imputed"] == 0
+        assert exhaustive["imputation_conflicts"] == 0  # per-sample convexity holds on the full grid
         assert not exhaustive["adaptive"] and all(g["samples"] == 40 for g in exhaustive["grid"]["candidates"])
         # Common random numbers: a candidate that reached the cap has exactly the exhaustive estimate.
         for a, e in zip(adaptive["grid"]["candidates"], exhaustive["grid"]["candidates"]):
             if a["samples"] == 40:
                 assert a["p"] == e["p"]
             assert a["cleared"] == e["cleared"]
-        total_adaptive += adaptive["rollouts"]
-        total_exhaustive += exhaustive["rollouts"]
+        total_adaptive += adaptive["rollouts_simulated"]
+        total_exhaustive += exhaustive["rollouts_simulated"]
     # At a cap of 40 little can be saved (a candidate needs 29 straight stands to be called
     # above 0.9); the savings at the real size are measured in bench/bench_placement.py.
     assert total_adaptive < total_exhaustive
+
+
+def generated_towers_5x5():
+    rng = np.random.default_rng(5)
+    towers = [aligned(2), column([0.0, 0.01])]
+    for n in (3, 5):
+        towers.append(column([0.0] + list(np.round(rng.uniform(-0.008, 0.008, n - 1), 4))))
+    return towers
+
+
+def test_convex_imputation_matches_exhaustive_on_generated_towers(mujoco):
+    """Adaptive with imputation against the exhaustive grid, outcome by outcome."""
+    sims = exhaustive_sims = imputed = 0
+    for tower in generated_towers_5x5():
+        req = parse_placement(request(tower, grid=5, samples_per_candidate=40), Limits())
+        plan = PlacementPlan(req)
+        adaptive = run_plan(plan, mujoco)
+        ex_plan = PlacementPlan(parse_placement({**request(tower, grid=5, samples_per_candidate=40),
+                                                 "exhaustive": True}, Limits()))
+        exhaustive = run_plan(ex_plan, mujoco)
+        assert decision(adaptive) == decision(exhaustive)
+        assert exhaustive["imputation_conflicts"] == 0
+        mask = (plan._known_mat >= 0) & (plan._sim < 0)
+        assert (plan._known_mat[mask] == ex_plan._sim[mask]).all()  # every imputed outcome is right
+        known = plan._known_mat >= 0
+        assert (plan._known_mat[known & ~mask] == ex_plan._sim[known & ~mask]).all()  # CRN: same draws
+        assert adaptive["outcomes"]["imputed"] > 0
+        assert adaptive["outcomes"]["simulated"] + adaptive["outcomes"]["imputed"] == adaptive["rollouts"] - 40
+        sims += adaptive["rollouts_simulated"]
+        exhaustive_sims += exhaustive["rollouts_simulated"]
+        imputed += int(mask.sum())
+    assert sims < exhaustive_sims / 2 and imputed > 0
+
+
+def test_lattice_convexity_helpers():
+    grid = np.array([(i, j) for j in range(5) for i in range(5)])
+    square = lattice_hull(np.array([[1, 1], [3, 1], [1, 3], [3, 3], [2, 2]]))
+    assert len(square) == 4 and in_hull(square, grid).sum() == 9
+    # Fell at (4, 2), stood on the square: only (4, 2)'s far side, which is off this grid.
+    assert not in_shadow(square, np.array([4, 2]), grid).any()
+    point = lattice_hull(np.array([[0, 0]]))
+    assert grid[in_shadow(point, np.array([1, 1]), grid)].tolist() == [[2, 2], [3, 3], [4, 4]]
+    segment = lattice_hull(np.array([[0, 2], [2, 2]]))
+    assert grid[in_hull(segment, grid)].tolist() == [[0, 2], [1, 2], [2, 2]]
+    assert grid[in_shadow(segment, np.array([3, 2]), grid)].tolist() == [[4, 2]]
 
 
 def run_shuffled(plan, backend, seed):
@@ -127,8 +183,9 @@ def run_shuffled(plan, backend, seed):
         step = plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings))
 
 
-def test_answer_does_not_depend_on_arrival_order_or_job_size(mujoco):
-    req = parse_placement(request(column([0.0, 0.008]), grid=3, samples_per_candidate=30), Limits())
+@pytest.mark.parametrize("impute, grid", [("convex", 3), ("convex", 5), ("none", 3)])
+def test_answer_does_not_depend_on_arrival_order_or_job_size(mujoco, impute, grid):
+    req = parse_placement(request(column([0.0, 0.008]), grid=grid, samples_per_candidate=30, impute=impute), Limits())
     reference = run_plan(PlacementPlan(req), mujoco)
     for seed, job_rollouts, lookahead in ((1, 7, 1), (2, 13, 2)):
         answer = run_shuffled(PlacementPlan(req, job_rollouts=job_rollouts, lookahead=lookahead), mujoco, seed)
@@ -156,6 +213,7 @@ def test_stopping_rule():
         ({"block": {"size": [0.06, 0.05, 0.05], "mass": 0.1}}, InvalidInput, "block.size"),
         ({"block": {"size": [0.05, 0.05, 0.05]}}, InvalidInput, "block.mass"),
         ({"strategy": "median"}, InvalidInput, "strategy"),
+        ({"impute": "linear"}, InvalidInput, "impute"),
         ({"support": "nope"}, InvalidInput, "support"),
         ({"yaws": []}, InvalidInput, "yaws"),
         ({"colour": "red"}, InvalidInput, "colour"),
