@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strategy", choices=("centroid", "argmax"), default="centroid")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--exhaustive", action="store_true", help="sample every candidate to the cap (no adaptive stopping)")
+    p.add_argument("--impute", choices=("convex", "none"), default=None,
+                   help="adaptive mode: infer outcomes from per-sample convexity of the stable set (convex, the "
+                        "default) or simulate every outcome used (none)")
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
@@ -98,6 +101,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     _farm_arguments(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("evaluate", help="episodes of the stacking task against a world: accuracy, Brier, success per strategy")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--blocks", default="2..4", metavar="K..M", help="initial tower sizes (default 2..4)")
+    p.add_argument("--place", type=int, default=2, metavar="N", help="blocks to place per episode (default 2)")
+    p.add_argument("--sensor-sigma", type=float, default=0.002, metavar="METRES", help="default 0.002")
+    p.add_argument("--actuation-sigma", type=float, default=0.003, metavar="METRES", help="default 0.003")
+    p.add_argument("--model-backend", default=None, help="backend of the model's rollouts on the farm (default mujoco)")
+    p.add_argument("--world-backend", default="pybullet", help="backend of the world, run in this process (default pybullet)")
+    p.add_argument("--strategy", nargs="+", default=None, metavar="NAME",
+                   help="centroid argmax centre com random (default: all)")
+    p.add_argument("--grid", type=int, default=5, help="placement grid N x N (default 5)")
+    p.add_argument("--samples-per-candidate", type=int, default=40, metavar="N", help="per-candidate cap (default 40)")
+    p.add_argument("--threshold", type=float, default=0.9)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print the results (metrics and per-step records) as JSON")
+    p.add_argument("--report", type=Path, default=None, metavar="DIR", help="write DIR/report.md with plots")
+    p.add_argument("--sweep", type=float, nargs="*", default=None, metavar="METRES",
+                   help="with --report: actuation sigmas for the success-versus-noise plot (default 0.001 0.003 0.006 0.01)")
+    p.add_argument("--sweep-sensor", action="store_true", help="sweep the sensor sigma instead of the actuation sigma")
+    p.add_argument("--sweep-episodes", type=int, default=None, metavar="N", help="episodes per sweep point (default --episodes)")
+    p.add_argument("--examples", type=int, default=2, help="with --report: example episodes with heatmaps (default 2)")
+    _farm_arguments(p)
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("worker", help="run a worker process that serves rollout jobs")
     p.add_argument("--backend", default=None, help="physics backend plugin (default mujoco)")
@@ -255,6 +282,8 @@ def cmd_place(args: argparse.Namespace) -> int:
         options["support"] = args.support
     if args.yaws is not None:
         options["yaws"] = args.yaws
+    if args.impute is not None:
+        options["impute"] = args.impute
     with _client(args) as client:
         bar = ProgressBar(str(args.tower))
         try:
@@ -361,6 +390,52 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(f"  episode: {out / '3-episode.json'}")
             print(f"  picture: {explanation_picture(episode, explanation, out / '3-explanation.png')}\n", flush=True)
     print(f"done in {time.monotonic() - started:.1f} s; pictures in {out}/")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """The sequential stacking task against a world backend; see coordinator/evaluation.py."""
+    import dataclasses
+
+    from coordinator import evaluation as ev
+
+    from .backends import create_backend
+
+    try:
+        lo, _, hi = args.blocks.partition("..")
+        blocks = (int(lo), int(hi or lo))
+        cfg = ev.EvalConfig(
+            episodes=args.episodes, blocks=blocks, place=args.place, sensor_sigma_m=args.sensor_sigma,
+            actuation_sigma_m=args.actuation_sigma, model_backend=args.model_backend or args.backend or "mujoco",
+            world_backend=args.world_backend, strategies=tuple(args.strategy or ev.STRATEGIES), seed=args.seed,
+            grid=args.grid, samples_per_candidate=args.samples_per_candidate, threshold=args.threshold,
+        )
+    except ValueError as exc:
+        raise StackcauseError(f"evaluate: {exc}", field="evaluate") from None
+    args.backend = cfg.model_backend  # the embedded farm's workers run the model's backend
+    log = (lambda line: print(line, file=sys.stderr, flush=True)) if not args.json else None
+    with create_backend(cfg.world_backend) as backend, _client(args) as client:
+        world = ev.World(backend)
+        results = ev.run_evaluation(cfg, client, world, examples=args.examples if args.report else 0, log=log)
+        sweep = []
+        if args.report is not None:
+            axis = "sensor_sigma_m" if args.sweep_sensor else "actuation_sigma_m"
+            for sigma in (args.sweep if args.sweep is not None else [0.001, 0.003, 0.006, 0.01]):
+                point = dataclasses.replace(cfg, episodes=args.sweep_episodes or cfg.episodes, **{axis: sigma})
+                if log:
+                    log(f"sweep: {axis} = {sigma:g}")
+                sweep.append(ev.run_evaluation(point, client, ev.World(backend), log=None))
+    if args.report is not None:
+        command = "stackcause evaluate " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else None
+        path = ev.write_report(results, args.report, sweep, sweep_axis=axis, examples=args.examples,
+                               title=f"Evaluation: model {cfg.model_backend}, world {cfg.world_backend}", command=command)
+        results["report"] = str(path)
+    if args.json:
+        print(json.dumps(ev.strip_answers(results)), flush=True)
+    else:
+        print(ev.format_results(results), flush=True)
+        if "report" in results:
+            print(f"report: {results['report']}")
     return 0
 
 

@@ -1,0 +1,641 @@
+"""Evaluation against a "reality": the sequential stacking task, prediction accuracy and task success.
+
+An episode: a true initial tower (K..M blocks, mild offsets) and a sequence of
+blocks to place, both drawn from counter-based streams keyed by the evaluation
+seed and the episode index, so every strategy sees the same episodes. At each
+step the robot observes the true tower with sensor noise (observed = true + Ws,
+yaw kept, blocks laid flat and settled), asks the MODEL for a placement and for
+P(stands) of it (a placement query through the farm, model backend), and
+executes it in the WORLD: the true tower, the commanded placement plus the
+drawn actuation noise Wa, one rollout on the world backend, in this process.
+The episode fails when the world's rollout falls; otherwise the world's final
+poses are the next true state and the robot re-observes with fresh noise.
+
+Strategies (every one gets its P(stands) from the same model query type, so
+accuracy and Brier are comparable):
+
+- ``centroid`` (the paper's threshold-centroid) and ``argmax``: a placement
+  query over the grid;
+- ``centre``: the centre of the top face;
+- ``com``: the static centre-of-mass correction: the position on the top face
+  that maximises the smallest static margin (:mod:`stackcause.statics`) of the
+  believed tower with the block added, i.e. the combined COM above every
+  interface as central as possible;
+- ``random``: a uniformly random position of the block's centre on the top face.
+
+The baselines' P(stands) is a placement query with the one explicit candidate
+(``candidates``), sampled to the cap with the same common random numbers.
+
+Pure parts (episode draws, observation, execution poses, baseline choices,
+metrics) are separate from the loop that talks to the model and the world
+(:func:`run_evaluation`) and from the report (:func:`write_report`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from stackcause import geometry, statics
+from stackcause.noise import ActuationNoise, SensorNoise, uniforms
+from stackcause.physics import BlockBody, PhysicsBackend, Scene, SimSettings
+from stackcause.tower import Block, Tower, parse_tower
+
+from .placement import CandidateGrid, PlacementRequest
+from .requests import MAX_SEED
+
+STRATEGIES = ("centroid", "argmax", "centre", "com", "random")
+GRID_STRATEGIES = ("centroid", "argmax")
+STEP_STRIDE = 1000  # sample index of (episode e, step t) in the evaluation streams: e * STEP_STRIDE + t
+FOOTPRINT_M = 0.05
+CALIBRATION_BINS = 5
+
+TOWER_STREAM = "evaluation/tower"
+BLOCKS_STREAM = "evaluation/blocks"
+SENSOR_STREAM = "evaluation/sensor"
+ACTUATION_STREAM = "evaluation/actuation"
+RANDOM_STREAM = "evaluation/random"
+QUERY_STREAM = "evaluation/query"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 10
+    blocks: tuple[int, int] = (2, 4)  # initial tower sizes, inclusive
+    place: int = 2  # blocks to place per episode
+    sensor_sigma_m: float = 0.002
+    actuation_sigma_m: float = 0.003
+    model_backend: str = "mujoco"
+    world_backend: str = "pybullet"
+    strategies: tuple[str, ...] = STRATEGIES
+    seed: int = 0
+    grid: int = 5
+    samples_per_candidate: int = 40
+    threshold: float = 0.9
+    offset_m: float = 0.006  # initial towers: each block's x, y offset from the one below, uniform in +-offset
+    yaw_offset_rad: float = 0.05
+
+    def __post_init__(self) -> None:
+        lo, hi = self.blocks
+        if not (1 <= lo <= hi):
+            raise ValueError(f"blocks must be K..M with 1 <= K <= M, got {lo}..{hi}")
+        if self.episodes < 1 or self.place < 1:
+            raise ValueError("episodes and place must be at least 1")
+        unknown = [s for s in self.strategies if s not in STRATEGIES]
+        if unknown:
+            raise ValueError(f"unknown strategy {unknown[0]!r} (known: {', '.join(STRATEGIES)})")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["blocks"] = list(self.blocks)
+        d["strategies"] = list(self.strategies)
+        return d
+
+
+# --- episodes (pure) ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Episode:
+    index: int
+    initial: Tower  # the true initial tower as drawn (settled geometrically)
+    blocks: tuple[Block, ...]  # the blocks to place, in order (positions unused)
+
+
+def _u(cfg: EvalConfig, stream: str, index: int, width: int) -> np.ndarray:
+    return uniforms(cfg.seed, stream, np.array([index]), width)[0]
+
+
+def _cube(name: str, height: float, density_scale: float, friction: float = 0.5) -> dict[str, Any]:
+    mass = 0.1 * (height / FOOTPRINT_M) * density_scale
+    return {"name": name, "size": [FOOTPRINT_M, FOOTPRINT_M, height], "mass": mass, "friction": friction}
+
+
+def draw_episode(cfg: EvalConfig, e: int) -> Episode:
+    """The true initial tower and the blocks to place in episode e: a function of (seed, e) only."""
+    lo, hi = cfg.blocks
+    u = _u(cfg, TOWER_STREAM, e, 1 + 5 * hi)
+    n = lo + min(hi - lo, int(u[0] * (hi - lo + 1)))
+    blocks, x, y = [], 0.0, 0.0
+    for k in range(n):
+        a = u[1 + 5 * k: 6 + 5 * k]
+        if k > 0:
+            x += (2 * a[0] - 1) * cfg.offset_m
+            y += (2 * a[1] - 1) * cfg.offset_m
+        yaw = (2 * a[2] - 1) * cfg.yaw_offset_rad
+        b = _cube(f"b{k}", 0.045 + 0.01 * a[3], 0.8 + 0.4 * a[4])
+        b["position"] = [x, y, 0.0]
+        b["orientation"] = [float(v) for v in geometry.yaw_quat(np.array(yaw))]
+        blocks.append(b)
+    sizes = np.array([b["size"] for b in blocks])
+    poses = np.array([b["position"] + b["orientation"] for b in blocks])
+    poses = geometry.settle_heights(sizes, poses)
+    for b, p in zip(blocks, poses):
+        b["position"] = [float(v) for v in p[:3]]
+    initial = parse_tower({"blocks": blocks})
+    w = _u(cfg, BLOCKS_STREAM, e, 2 * cfg.place)
+    to_place = tuple(
+        Block(**{"name": f"p{t}", "size_m": (FOOTPRINT_M, FOOTPRINT_M, 0.045 + 0.01 * w[2 * t]),
+                 "mass_kg": _cube("x", 0.045 + 0.01 * w[2 * t], 0.8 + 0.4 * w[2 * t + 1])["mass"],
+                 "position_m": (0.0, 0.0, 0.0)})
+        for t in range(cfg.place)
+    )
+    return Episode(e, initial, to_place)
+
+
+def yaw_of(q: np.ndarray) -> np.ndarray:
+    """Yaw about world z of (nearly flat) orientations: the direction of the block's x axis."""
+    r = geometry.quat_to_matrix(q)
+    return np.arctan2(r[..., 1, 0], r[..., 0, 0])
+
+
+def observe(cfg: EvalConfig, true_tower: Tower, e: int, t: int) -> Tower:
+    """The robot's observation z = true + Ws in x, y (yaw observed exactly), blocks laid flat and settled.
+
+    The draw is keyed by (seed, episode, step), so every strategy sees the same sensor noise.
+    """
+    n = true_tower.n_blocks
+    ws = SensorNoise.isotropic(cfg.sensor_sigma_m).draw(cfg.seed, SENSOR_STREAM, np.array([e * STEP_STRIDE + t]), n)[0]
+    poses = true_tower.poses.copy()
+    yaw = yaw_of(poses[:, 3:7])
+    poses[:, 0:2] += ws[:, 0:2]
+    poses[:, 3:7] = geometry.yaw_quat(yaw + ws[:, 2])
+    poses = geometry.settle_heights(true_tower.sizes, poses)
+    return parse_tower({"blocks": [b.with_pose(p).to_dict() for b, p in zip(true_tower.blocks, poses)]})
+
+
+def actuation_draw(cfg: EvalConfig, e: int, t: int) -> np.ndarray:
+    """Wa of step t of episode e: (dx, dy, dyaw), the same for every strategy."""
+    return ActuationNoise.isotropic(cfg.actuation_sigma_m).draw(
+        cfg.seed, ACTUATION_STREAM, np.array([e * STEP_STRIDE + t]), 1)[0, 0]
+
+
+def query_seed(cfg: EvalConfig, e: int, t: int) -> int:
+    """The model query's seed at (episode, step): shared by every strategy."""
+    return int(_u(cfg, QUERY_STREAM, e * STEP_STRIDE + t, 1)[0] * (MAX_SEED - 1))
+
+
+def executed_poses(true_tower: Tower, block: Block, xy: np.ndarray, q: np.ndarray,
+                   wa: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Initial world state: the true tower and the block at commanded (xy, q) + Wa, resting on what it overlaps.
+
+    Returns the (n + 1, 7) poses and whether the block lands on the tower (False: it missed, onto the table).
+    """
+    pose = np.zeros(7)
+    pose[0:2] = np.asarray(xy, dtype=float) + wa[0:2]
+    pose[3:7] = geometry.apply_yaw(np.asarray(q, dtype=float), np.array(wa[2]))
+    size = np.array(block.size_m)
+    axes = geometry.footprint_axes(size, pose[3:7])
+    base = true_tower.poses
+    tops = base[:, 2] + geometry.half_height(true_tower.sizes, base[:, 3:7])
+    t_axes = geometry.footprint_axes(true_tower.sizes, base[:, 3:7])
+    floor, on_tower = 0.0, False
+    for j in range(true_tower.n_blocks):
+        if geometry.footprint_overlap_depth(pose[:2], axes, base[j, :2], t_axes[j]) > geometry.OVERLAP_EPS_M:
+            floor, on_tower = max(floor, float(tops[j])), True
+    pose[2] = floor + float(geometry.half_height(size, pose[3:7]))
+    return np.vstack([base, pose[None]]), on_tower
+
+
+def support_grid(observed: Tower, block: Block) -> CandidateGrid:
+    """The placement query's frame over the top face (support, centre, yaw, half extents)."""
+    return CandidateGrid.build(PlacementRequest(tower=observed, block=block, grid=1))
+
+
+def _frame_xy(g: CandidateGrid, uv: np.ndarray) -> np.ndarray:
+    c, s = math.cos(g.frame_yaw), math.sin(g.frame_yaw)
+    uv = np.atleast_2d(uv)
+    return g.centre[None, :] + uv[:, :1] * np.array([[c, s]]) + uv[:, 1:] * np.array([[-s, c]])
+
+
+def _inside_distance(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Signed distance of each point (m, 2) inside a convex CCW polygon (vectorised signed_distance_inside)."""
+    if len(poly) < 3:
+        return np.full(len(points), -np.inf)
+    best = np.full(len(points), np.inf)
+    for k in range(len(poly)):
+        a, b = poly[k], poly[(k + 1) % len(poly)]
+        edge = b - a
+        length = float(np.hypot(edge[0], edge[1]))
+        if length == 0:
+            continue
+        best = np.minimum(best, (edge[0] * (points[:, 1] - a[1]) - edge[1] * (points[:, 0] - a[0])) / length)
+    return best
+
+
+def com_margins(observed: Tower, block: Block, uv: np.ndarray) -> np.ndarray:
+    """The static margin (smallest over interfaces) of the believed tower with the block at each (u, v).
+
+    Equal to :func:`stackcause.statics.static_margin` of the tower with the block added, aligned with the
+    support and resting on its top face, but vectorised: the interfaces below the support keep their contact
+    regions and only their load's COM moves (the new block's mass at p); the new block's own margin is the
+    distance of p inside its footprint's overlap with the top face. Towers with bridges: -inf.
+    """
+    g = support_grid(observed, block)
+    uv = np.atleast_2d(np.asarray(uv, dtype=float))
+    p = _frame_xy(g, uv)
+    sup = statics.supports(observed)
+    if any(len(s) != 1 for s in sup):
+        return np.full(len(uv), -np.inf)
+    poses, sizes, masses = observed.poses, observed.sizes, observed.masses
+    corners = geometry.footprint_corners(poses[:, :2], geometry.footprint_axes(sizes, poses[:, 3:7]))
+    above: list[set[int]] = [{i} for i in range(observed.n_blocks)]
+    for i in reversed(range(observed.n_blocks)):
+        if sup[i][0] is not None:
+            above[sup[i][0]] |= above[i]  # type: ignore[index]
+    chain, j = set(), g.support
+    while j is not None:
+        chain.add(j)
+        j = sup[j][0]
+    m = block.mass_kg
+    margin = np.full(len(uv), np.inf)
+    for i in range(observed.n_blocks):
+        load = sorted(above[i])
+        mass = masses[load].sum()
+        com = np.average(poses[load, :2], axis=0, weights=masses[load])
+        s = sup[i][0]
+        region = corners[i] if s is None else geometry.polygon_clip(corners[i], corners[s])
+        pts = (mass * com[None, :] + m * p) / (mass + m) if i in chain else np.broadcast_to(com, (len(uv), 2))
+        margin = np.minimum(margin, _inside_distance(np.ascontiguousarray(pts), region))
+    q = geometry.apply_yaw(np.array(block.orientation_xyzw), np.array(g.frame_yaw))
+    axes = geometry.footprint_axes(np.array(block.size_m), q)
+    c, s_ = math.cos(g.frame_yaw), math.sin(g.frame_yaw)
+    u_hat, v_hat = np.array([c, s_]), np.array([-s_, c])
+    bu = float(np.abs(axes @ u_hat).sum())
+    bv = float(np.abs(axes @ v_hat).sum())
+    hu, hv = g.half_extents
+    own = np.minimum.reduce([np.full(len(uv), bu), hu - np.abs(uv[:, 0]), np.full(len(uv), bv), hv - np.abs(uv[:, 1])])
+    return np.minimum(margin, own)
+
+
+def com_choice(observed: Tower, block: Block, resolution: int = 41, refine: int = 2) -> tuple[float, float]:
+    """The static centre-of-mass correction: (u, v) on the top face maximising the smallest static margin.
+
+    The margin is the static rule's (:func:`com_margins`): the combined COM of the blocks above each interface
+    inside its contact region. Grid search over the face, then ``refine`` finer searches around the best;
+    ties: nearest the face centre.
+    """
+    g = support_grid(observed, block)
+    hu, hv = g.half_extents
+    centre_uv, span = np.zeros(2), np.array([hu, hv])
+    best_uv = np.zeros(2)
+    for _ in range(1 + refine):
+        us = np.clip(centre_uv[0] + np.linspace(-span[0], span[0], resolution), -hu, hu)
+        vs = np.clip(centre_uv[1] + np.linspace(-span[1], span[1], resolution), -hv, hv)
+        uv = np.stack(np.meshgrid(us, vs), axis=-1).reshape(-1, 2)
+        margins = com_margins(observed, block, uv)
+        top = np.flatnonzero(margins >= margins.max() - 1e-12)
+        best_uv = uv[top[np.argmin(np.linalg.norm(uv[top], axis=1))]]
+        centre_uv, span = best_uv, span * 2.0 / (resolution - 1)
+    return float(best_uv[0]), float(best_uv[1])
+
+
+def placed_at(observed: Tower, block: Block, uv: tuple[float, float]) -> Tower:
+    """The believed tower with the block at (u, v) on the top face, aligned with the support, resting on it."""
+    g = support_grid(observed, block)
+    q = geometry.apply_yaw(np.array(block.orientation_xyzw), np.array(g.frame_yaw))
+    xy = _frame_xy(g, np.array(uv))[0]
+    top = observed.poses[g.support, 2] + float(geometry.half_height(observed.sizes[g.support], observed.poses[g.support, 3:7]))
+    z = top + float(geometry.half_height(np.array(block.size_m), q))
+    return observed.with_block(block.with_pose(np.array([xy[0], xy[1], z, *q])))
+
+
+def random_choice(cfg: EvalConfig, observed: Tower, block: Block, e: int, t: int) -> tuple[float, float]:
+    """A uniformly random position of the block's centre on the top face (stream keyed by episode and step)."""
+    g = support_grid(observed, block)
+    a = _u(cfg, RANDOM_STREAM, e * STEP_STRIDE + t, 2)
+    hu, hv = g.half_extents
+    return float((2 * a[0] - 1) * hu), float((2 * a[1] - 1) * hv)
+
+
+# --- metrics (pure) -------------------------------------------------------------------
+
+
+def brier_score(p: Sequence[float], stood: Sequence[bool]) -> float:
+    p_arr, y = np.asarray(p, dtype=float), np.asarray(stood, dtype=float)
+    return float(np.mean((p_arr - y) ** 2)) if len(p_arr) else float("nan")
+
+
+def accuracy(p: Sequence[float], stood: Sequence[bool]) -> float:
+    """Share of steps where "stands iff P >= 0.5" matched what happened."""
+    p_arr, y = np.asarray(p, dtype=float), np.asarray(stood, dtype=bool)
+    return float(np.mean((p_arr >= 0.5) == y)) if len(p_arr) else float("nan")
+
+
+def calibration(p: Sequence[float], stood: Sequence[bool], bins: int = CALIBRATION_BINS) -> list[dict[str, Any]]:
+    """Equal-width bins of P over [0, 1] (the last one closed): count, mean P, observed frequency of standing."""
+    p_arr, y = np.asarray(p, dtype=float), np.asarray(stood, dtype=float)
+    which = np.minimum((p_arr * bins).astype(int), bins - 1)
+    out = []
+    for b in range(bins):
+        sel = which == b
+        n = int(sel.sum())
+        out.append({
+            "lo": b / bins, "hi": (b + 1) / bins, "count": n,
+            "mean_p": float(p_arr[sel].mean()) if n else None,
+            "stood_rate": float(y[sel].mean()) if n else None,
+        })
+    return out
+
+
+def metrics(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Metrics of one strategy's episode records (see :func:`run_episode`)."""
+    steps = [s for ep in episodes for s in ep["steps"]]
+    p = [s["p_stable"] for s in steps]
+    y = [s["stood"] for s in steps]
+    rollouts = [s["rollouts"] for s in steps]
+    times = [s["decision_s"] for s in steps]
+    return {
+        "episodes": len(episodes),
+        "placements": len(steps),
+        "task_success": float(np.mean([ep["completed"] for ep in episodes])) if episodes else float("nan"),
+        "placement_success": float(np.mean(y)) if y else float("nan"),
+        "accuracy": accuracy(p, y),
+        "brier": brier_score(p, y),
+        "mean_p": float(np.mean(p)) if p else float("nan"),
+        "calibration": calibration(p, y),
+        "rollouts": int(sum(rollouts)),
+        "rollouts_per_decision": float(np.mean(rollouts)) if rollouts else float("nan"),
+        "seconds_per_decision": float(np.mean(times)) if times else float("nan"),
+    }
+
+
+# --- the loop (model through a client, world in-process) --------------------------------------------
+
+
+class Model(Protocol):
+    def placement(self, tower: Any, block: Any, **kw: Any) -> dict[str, Any]: ...
+
+
+@dataclass
+class World:
+    """The world: one in-process backend, every rollout it ran counted."""
+
+    backend: PhysicsBackend
+    settings: SimSettings = field(default_factory=lambda: SimSettings(record_final_poses=True))
+    rollouts: int = 0
+
+    @property
+    def name(self) -> str:
+        return self.backend.name
+
+    def run(self, tower: Tower, poses: np.ndarray, extra: Block | None = None) -> tuple[bool, np.ndarray, float]:
+        bodies = tower.scene.bodies + ((BlockBody(extra.name, extra.size_m, extra.mass_kg, extra.friction),) if extra else ())
+        out = self.backend.simulate(Scene(bodies), np.asarray(poses, dtype=float)[None], self.settings)
+        self.rollouts += 1
+        assert out.final_poses is not None
+        return bool(out.fell[0]), out.final_poses[0], float(out.max_displacement_m[0])
+
+
+def settle_in_world(world: World, episode: Episode) -> Tower | None:
+    """The drawn initial tower after one world rollout (its own contact equilibrium); None if it fell."""
+    fell, final, _ = world.run(episode.initial, episode.initial.poses)
+    return None if fell else episode.initial.with_poses(final)
+
+
+def decide(cfg: EvalConfig, model: Model, strategy: str, observed: Tower, block: Block, e: int, t: int) -> dict[str, Any]:
+    """Ask the model for the strategy's placement and its P(stands); returns the placement answer."""
+    common = dict(
+        threshold=cfg.threshold, samples_per_candidate=cfg.samples_per_candidate,
+        sensor_sigma_m=cfg.sensor_sigma_m, actuation_sigma_m=cfg.actuation_sigma_m,
+        seed=query_seed(cfg, e, t), backend=cfg.model_backend,
+    )
+    block_dict = {k: v for k, v in block.to_dict().items() if k != "position" and k != "orientation"}
+    if strategy in GRID_STRATEGIES:
+        return model.placement(observed, block_dict, grid=cfg.grid, strategy=strategy, **common)
+    if strategy == "centre":
+        uv = (0.0, 0.0)
+    elif strategy == "com":
+        uv = com_choice(observed, block)
+    elif strategy == "random":
+        uv = random_choice(cfg, observed, block, e, t)
+    else:
+        raise ValueError(f"unknown strategy {strategy!r}")
+    return model.placement(observed, block_dict, grid=1, candidates=[list(uv)], strategy="argmax", impute="none",
+                           **common)
+
+
+def run_episode(cfg: EvalConfig, model: Model, world: World, strategy: str, episode: Episode, start: Tower,
+                keep_answers: bool = False) -> dict[str, Any]:
+    """One strategy on one episode from the world-settled initial tower ``start``."""
+    true_tower = start
+    steps: list[dict[str, Any]] = []
+    completed = True
+    for t, block in enumerate(episode.blocks):
+        observed = observe(cfg, true_tower, episode.index, t)
+        began = time.monotonic()
+        answer = decide(cfg, model, strategy, observed, block, episode.index, t)
+        decision_s = time.monotonic() - began
+        ch = answer["chosen"]
+        wa = actuation_draw(cfg, episode.index, t)
+        poses, on_tower = executed_poses(true_tower, block, np.array([ch["x"], ch["y"]]), np.array(ch["orientation"]), wa)
+        fell, final, disp = world.run(true_tower, poses, block)
+        stood = on_tower and not fell
+        step = {
+            "step": t,
+            "blocks_before": true_tower.n_blocks,
+            "block": block.name,
+            "commanded": {"x": ch["x"], "y": ch["y"], "yaw": ch["yaw"], "u": ch["u"], "v": ch["v"]},
+            "actuation": [float(v) for v in wa],
+            "p_stable": float(answer["p_stable"]),
+            "ci": [float(v) for v in answer["ci"]],
+            "cleared": len(answer["cleared"]) if strategy in GRID_STRATEGIES else None,
+            "rollouts": int(answer.get("rollouts_simulated", answer["rollouts"])),  # simulated by the model
+            "decision_s": decision_s,
+            "model_backend": answer.get("backend"),
+            "world_backend": world.name,
+            "outcome": "stood" if stood else ("missed" if not on_tower else "fell"),
+            "stood": stood,
+            "max_displacement_m": disp,
+        }
+        if keep_answers:
+            step["observed"] = observed.to_dict()
+            step["answer"] = answer
+        steps.append(step)
+        if not stood:
+            completed = False
+            break
+        true_tower = true_tower.with_block(block).with_poses(final)
+    return {"episode": episode.index, "strategy": strategy, "initial_blocks": start.n_blocks,
+            "completed": completed, "placed": sum(s["stood"] for s in steps), "steps": steps}
+
+
+def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int = 0,
+                   log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Every strategy on the same episodes. ``examples``: keep full answers of the first episodes."""
+    started = time.monotonic()
+    records: dict[str, list[dict[str, Any]]] = {s: [] for s in cfg.strategies}
+    skipped = []
+    initial = []
+    for e in range(cfg.episodes):
+        episode = draw_episode(cfg, e)
+        start = settle_in_world(world, episode)
+        initial.append({"episode": e, "blocks": episode.initial.n_blocks, "tower": episode.initial.to_dict(),
+                        "place": [b.name for b in episode.blocks], "stood_in_world": start is not None})
+        if start is None:
+            skipped.append(e)
+            continue
+        for s in cfg.strategies:
+            rec = run_episode(cfg, model, world, s, episode, start, keep_answers=e < examples)
+            records[s].append(rec)
+            if log:
+                last = rec["steps"][-1]
+                log(f"episode {e + 1}/{cfg.episodes} {s:8s}: {'completed' if rec['completed'] else 'FAILED'} "
+                    f"({rec['placed']}/{cfg.place} placed; last P = {last['p_stable']:.2f}, {last['outcome']})")
+    return {
+        "config": cfg.to_dict(),
+        "world_backend": world.name,
+        "world_rollouts": world.rollouts,
+        "episodes": initial,
+        "skipped_episodes": skipped,
+        "metrics": {s: metrics(records[s]) for s in cfg.strategies},
+        "records": records,
+        "elapsed_s": time.monotonic() - started,
+    }
+
+
+def strip_answers(results: dict[str, Any]) -> dict[str, Any]:
+    """The results without the full placement answers (for --json)."""
+    out = dict(results)
+    out["records"] = {
+        s: [{**ep, "steps": [{k: v for k, v in st.items() if k not in ("answer", "observed")} for st in ep["steps"]]}
+            for ep in eps]
+        for s, eps in results["records"].items()
+    }
+    return out
+
+
+def format_results(results: dict[str, Any]) -> str:
+    cfg = results["config"]
+    lines = [
+        f"evaluation: {cfg['episodes']} episodes, towers of {cfg['blocks'][0]}..{cfg['blocks'][1]} blocks + {cfg['place']} "
+        f"to place; sensor {cfg['sensor_sigma_m'] * 1000:g} mm, actuation {cfg['actuation_sigma_m'] * 1000:g} mm; "
+        f"model {cfg['model_backend']}, world {results['world_backend']}; grid {cfg['grid']}x{cfg['grid']}, cap "
+        f"{cfg['samples_per_candidate']}, threshold {cfg['threshold']:g}, seed {cfg['seed']}",
+        metrics_table(results["metrics"]),
+        f"{results['world_rollouts']} world rollouts; {results['elapsed_s']:.1f} s"
+        + (f"; skipped episodes (initial tower fell in the world): {results['skipped_episodes']}" if results["skipped_episodes"] else ""),
+    ]
+    return "\n".join(lines)
+
+
+def metrics_table(m: dict[str, dict[str, Any]]) -> str:
+    rows = ["| strategy | task success | placement success | accuracy | Brier | mean P | rollouts/decision | s/decision |",
+            "|---|---|---|---|---|---|---|---|"]
+    for s, v in m.items():
+        rows.append(
+            f"| {s} | {v['task_success']:.2f} ({v['episodes']}) | {v['placement_success']:.2f} ({v['placements']}) | "
+            f"{v['accuracy']:.2f} | {v['brier']:.3f} | {v['mean_p']:.2f} | {v['rollouts_per_decision']:.0f} | "
+            f"{v['seconds_per_decision']:.2f} |"
+        )
+    return "\n".join(rows)
+
+
+# --- the report ------------------------------------------------------------------------
+
+
+def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[str, Any]] = (),
+                 sweep_axis: str = "actuation_sigma_m", examples: int = 2, title: str | None = None,
+                 command: str | None = None) -> Path:
+    """report.md with the metrics table, calibration plot, success-versus-noise plot and example heatmaps."""
+    from stackcause.pictures import _pyplot, placement_picture
+    from stackcause.tower import parse_tower as _parse
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plt = _pyplot()
+    cfg = results["config"]
+    strategies = list(results["metrics"])
+
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1, label="perfect calibration")
+    for s in strategies:
+        bins = [b for b in results["metrics"][s]["calibration"] if b["count"]]
+        ax.plot([b["mean_p"] for b in bins], [b["stood_rate"] for b in bins], marker="o", label=s)
+        for b in bins:
+            ax.annotate(str(b["count"]), (b["mean_p"], b["stood_rate"]), fontsize=6, xytext=(3, -8),
+                        textcoords="offset points")
+    ax.set_xlim(-0.02, 1.02)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("predicted P(stands) (bin mean)")
+    ax.set_ylabel("observed frequency of standing")
+    ax.set_title(f"calibration, {CALIBRATION_BINS} bins (numbers: placements)", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "calibration.png", dpi=110)
+    plt.close(fig)
+
+    sweep_rows = []
+    if sweep:
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        xs = [r["config"][sweep_axis] * 1000 for r in sweep]
+        for s in strategies:
+            ax.plot(xs, [r["metrics"][s]["task_success"] for r in sweep], marker="o", label=s)
+        ax.set_xlabel(f"{sweep_axis.replace('_sigma_m', '')} sigma (mm)")
+        ax.set_ylabel("task success (towers completed)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"success versus noise ({sweep[0]['config']['episodes']} episodes per point)", fontsize=10)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "success_vs_noise.png", dpi=110)
+        plt.close(fig)
+        for r in sweep:
+            sweep_rows.append((r["config"][sweep_axis], r["metrics"]))
+
+    pictures = []
+    for s in [x for x in ("centroid", "argmax") if x in strategies][:1]:
+        for ep in results["records"][s]:
+            for st in ep["steps"]:
+                if "answer" not in st or len(pictures) >= 2 * examples:
+                    continue
+                name = f"example-e{ep['episode']}-s{st['step']}-{s}.png"
+                tower = _parse(st["observed"])
+                placement_picture(tower, st["answer"], out / name,
+                                  title=f"episode {ep['episode']} step {st['step']} ({s}): world {st['outcome']}")
+                pictures.append((ep["episode"], st, name))
+
+    md = [f"# {title or 'stackcause evaluation'}", ""]
+    if command:
+        md += ["Generated by", "", "```sh", command, "```", ""]
+    md += [
+        f"- episodes: {cfg['episodes']}, initial towers of {cfg['blocks'][0]}..{cfg['blocks'][1]} blocks "
+        f"(5 cm footprint, heights 4.5-5.5 cm, x/y offsets up to {cfg['offset_m'] * 1000:g} mm per level, yaw up to "
+        f"{cfg['yaw_offset_rad']:g} rad), {cfg['place']} blocks to place per episode",
+        f"- noise: sensor {cfg['sensor_sigma_m'] * 1000:g} mm, actuation {cfg['actuation_sigma_m'] * 1000:g} mm (x and y)",
+        f"- model: {cfg['model_backend']} on the farm; world: {results['world_backend']} in-process "
+        f"({results['world_rollouts']} world rollouts)",
+        f"- placement query: {cfg['grid']}x{cfg['grid']} grid, cap {cfg['samples_per_candidate']} samples per candidate, "
+        f"threshold {cfg['threshold']:g}; seed {cfg['seed']}; wall time {results['elapsed_s']:.0f} s",
+        "- accuracy: predict *stands* iff P >= 0.5; Brier: mean (P - stood)^2; task success: towers completed; "
+        "rollouts and seconds per decision are the model's (the COM baseline's search is in its seconds)",
+        "",
+        "## Metrics per strategy",
+        "",
+        metrics_table(results["metrics"]),
+        "",
+    ]
+    if results["skipped_episodes"]:
+        md += [f"Skipped (the drawn initial tower fell in the world): {results['skipped_episodes']}", ""]
+    md += ["## Calibration", "", "![calibration](calibration.png)", ""]
+    if sweep_rows:
+        md += ["## Success versus noise", "", "![success versus noise](success_vs_noise.png)", "",
+               "| " + sweep_axis + " (mm) | " + " | ".join(strategies) + " |",
+               "|---|" + "---|" * len(strategies)]
+        for x, m in sweep_rows:
+            md.append(f"| {x * 1000:g} | " + " | ".join(f"{m[s]['task_success']:.2f}" for s in strategies) + " |")
+        md.append("")
+    if pictures:
+        md += ["## Example episodes", ""]
+        for e, st, name in pictures:
+            md += [f"Episode {e}, step {st['step']}: P(stands) = {st['p_stable']:.3f}, "
+                   f"{st['rollouts']} rollouts, world: **{st['outcome']}**.", "", f"![{name}]({name})", ""]
+    (out / "report.md").write_text("\n".join(md))
+    (out / "results.json").write_text(json.dumps({"results": strip_answers(results),
+                                                  "sweep": [strip_answers(r) for r in sweep]}, indent=1))
+    return out / "report.md"

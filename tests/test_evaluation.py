@@ -1,0 +1,153 @@
+"""Evaluation (coordinator/evaluation.py): metrics on hand-made records, the episode draws, and small real runs.
+
+The runs use the real embedded farm for the model and a real in-process engine for the world, with a
+handful of episodes, 2 x 2 grids and caps of 10 so the file stays short.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+from coordinator import evaluation as ev
+from coordinator.embedded import EmbeddedFarm
+from stackcause import statics
+from stackcause.backends import create_backend
+from stackcause.cli import main
+from stackcause.client import Client
+
+SMALL = dict(episodes=2, blocks=(2, 3), place=2, grid=2, samples_per_candidate=10, seed=5)
+
+
+# --- metrics on hand-made records ------------------------------------------------------
+
+
+def step(p, stood, rollouts=10, seconds=0.5):
+    return {"p_stable": p, "stood": stood, "rollouts": rollouts, "decision_s": seconds}
+
+
+def test_brier_accuracy_and_calibration_by_hand():
+    p = [0.9, 0.8, 0.3, 0.6, 0.1]
+    y = [True, False, False, True, True]
+    # Brier: (0.01 + 0.64 + 0.09 + 0.16 + 0.81) / 5 = 1.71 / 5
+    assert ev.brier_score(p, y) == pytest.approx(0.342)
+    # Predicted stands (P >= 0.5): T T F T F against T F F T T -> 3 of 5 right
+    assert ev.accuracy(p, y) == pytest.approx(0.6)
+    assert ev.accuracy([0.5], [True]) == 1.0  # 0.5 counts as "stands"
+    bins = ev.calibration(p, y, bins=5)
+    assert [b["count"] for b in bins] == [1, 1, 0, 1, 2]
+    assert bins[4]["mean_p"] == pytest.approx(0.85) and bins[4]["stood_rate"] == pytest.approx(0.5)
+    assert bins[2]["mean_p"] is None
+    assert ev.calibration([1.0], [True], bins=5)[4]["count"] == 1  # the last bin is closed
+
+
+def test_metrics_of_episode_records():
+    episodes = [
+        {"completed": True, "steps": [step(1.0, True, 100, 1.0), step(0.9, True, 50, 2.0)]},
+        {"completed": False, "steps": [step(0.95, True), step(0.2, False)]},
+        {"completed": False, "steps": [step(0.7, False)]},
+    ]
+    m = ev.metrics(episodes)
+    assert m["episodes"] == 3 and m["placements"] == 5
+    assert m["task_success"] == pytest.approx(1 / 3)
+    assert m["placement_success"] == pytest.approx(3 / 5)
+    assert m["accuracy"] == pytest.approx(4 / 5)  # only the 0.7 that fell is wrong
+    assert m["brier"] == pytest.approx((0 + 0.01 + 0.0025 + 0.04 + 0.49) / 5)
+    assert m["rollouts"] == 180 and m["rollouts_per_decision"] == pytest.approx(36)
+    assert m["seconds_per_decision"] == pytest.approx((1.0 + 2.0 + 0.5 * 3) / 5)
+
+
+# --- pure episode parts --------------------------------------------------------------------
+
+
+def test_episode_draws_depend_only_on_seed_and_index():
+    cfg = ev.EvalConfig(**SMALL)
+    a, b = ev.draw_episode(cfg, 1), ev.draw_episode(cfg, 1)
+    assert a.initial == b.initial and a.blocks == b.blocks
+    assert ev.draw_episode(cfg, 0).initial != a.initial
+    assert 2 <= a.initial.n_blocks <= 3 and len(a.blocks) == 2
+    other = ev.EvalConfig(**{**SMALL, "strategies": ("random",), "seed": 5})
+    assert ev.draw_episode(other, 1).initial == a.initial  # the strategies do not enter the draws
+    np.testing.assert_array_equal(ev.actuation_draw(cfg, 1, 0), ev.actuation_draw(other, 1, 0))
+    assert ev.observe(cfg, a.initial, 1, 0) == ev.observe(other, a.initial, 1, 0)
+    assert ev.observe(cfg, a.initial, 1, 0) != ev.observe(cfg, a.initial, 1, 1)  # fresh noise per step
+
+
+def test_com_margins_are_the_static_rule():
+    cfg = ev.EvalConfig(**{**SMALL, "blocks": (3, 4)})
+    rng = np.random.default_rng(0)
+    for e in range(3):
+        episode = ev.draw_episode(cfg, e)
+        observed = ev.observe(cfg, episode.initial, e, 0)
+        block = episode.blocks[0]
+        uv = rng.uniform(-0.025, 0.025, (12, 2))
+        fast = ev.com_margins(observed, block, uv)
+        slow = [statics.static_margin(ev.placed_at(observed, block, tuple(x))) for x in uv]
+        np.testing.assert_allclose(fast, slow, atol=1e-12)
+        best = ev.com_choice(observed, block)
+        best_margin = statics.static_margin(ev.placed_at(observed, block, best))
+        assert best_margin >= max(slow) - 1e-9
+
+
+# --- real runs -----------------------------------------------------------------------------
+
+
+def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp_path):
+    cfg = ev.EvalConfig(**SMALL, strategies=("centroid", "centre", "random"), model_backend="mujoco",
+                        world_backend="pybullet")
+    with create_backend("pybullet") as engine, EmbeddedFarm(workers=1, backend="mujoco") as farm, \
+            Client(farm.endpoint) as client:
+        world = ev.World(engine)
+        results = ev.run_evaluation(cfg, client, world, examples=cfg.episodes)
+    assert type(engine).__module__.startswith("plugins.pybullet")
+    records = results["records"]
+    steps = sum(len(ep["steps"]) for eps in records.values() for ep in eps)
+    # One world rollout per drawn initial tower (its settling) and one per executed placement.
+    assert world.rollouts == cfg.episodes + steps
+    for eps in records.values():
+        assert [ep["episode"] for ep in eps] == list(range(cfg.episodes))
+        for ep in eps:
+            for st in ep["steps"]:
+                assert st["world_backend"] == "pybullet" and st["model_backend"] == "mujoco"
+                assert 0.0 <= st["p_stable"] <= 1.0 and st["rollouts"] > 0
+    for e in range(cfg.episodes):
+        first = [records[s][e]["steps"][0] for s in cfg.strategies]
+        # Same initial tower, same first observation, same block, same actuation draw for every strategy.
+        assert all(f["observed"] == first[0]["observed"] for f in first)
+        assert all(f["block"] == first[0]["block"] == "p0" for f in first)
+        assert all(f["actuation"] == first[0]["actuation"] for f in first)
+        assert len({records[s][e]["initial_blocks"] for s in cfg.strategies}) == 1
+        # Later steps: the same block sequence and noise draws wherever both strategies got there.
+        for s in cfg.strategies:
+            for st in records[s][e]["steps"]:
+                assert st["block"] == f"p{st['step']}"
+                assert st["actuation"] == [float(v) for v in ev.actuation_draw(cfg, e, st["step"])]
+    m = results["metrics"]
+    assert set(m) == set(cfg.strategies)
+    assert m["centre"]["rollouts_per_decision"] == cfg.samples_per_candidate
+    report = ev.write_report(results, tmp_path / "report", sweep=[results], examples=1)
+    text = report.read_text()
+    assert "| centroid |" in text and "calibration.png" in text and "success_vs_noise.png" in text
+    assert (tmp_path / "report" / "calibration.png").stat().st_size > 0
+    assert list((tmp_path / "report").glob("example-*.png"))
+
+
+def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(["evaluate", "--episodes", "1", "--blocks", "2..2", "--place", "1", "--grid", "2",
+                     "--samples-per-candidate", "10", "--strategy", "centre", "com", "--model-backend", "pybullet",
+                     "--world-backend", "mujoco", "--workers", "1", "--json"])
+    assert code == 0
+    results = json.loads(out.getvalue())
+    assert results["world_backend"] == "mujoco" and results["config"]["model_backend"] == "pybullet"
+    for s in ("centre", "com"):
+        (ep,) = results["records"][s]
+        (st,) = ep["steps"]
+        assert st["world_backend"] == "mujoco" and st["model_backend"] == "pybullet"
+        assert st["rollouts"] == 10
+    assert results["records"]["centre"][0]["steps"][0]["commanded"]["u"] == pytest.approx(0.0)
