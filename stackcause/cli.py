@@ -131,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--threads", type=int, default=None, help="executor threads, each with its own engine (default 1)")
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="exit when process PID is gone (the embedded farm passes its own pid)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE", help="worker TOML config")
     p.set_defaults(func=cmd_worker)
 
@@ -460,6 +462,21 @@ def _catch_stop_signals() -> None:
         signal.signal(sig, lambda *_: _STOP.set())
 
 
+def _stop_when_gone(pid: int) -> None:
+    """Stop this command when process ``pid`` ends, so no worker outlives a killed embedded farm."""
+    import os
+
+    def watch() -> None:
+        while not _STOP.wait(1.0):
+            if os.getppid() != pid:
+                try:
+                    os.kill(pid, 0)
+                except ProcessLookupError:
+                    _STOP.set()
+
+    threading.Thread(target=watch, name="stackcause-parent-watch", daemon=True).start()
+
+
 def _wait_for_signal() -> None:
     while not _STOP.wait(0.5):
         pass
@@ -481,6 +498,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     with zenoh.open(zconf) as session:
         worker = Worker(session, backend, threads=threads, backend_options=conf.backend_options).start()
         print(f"worker {worker.worker_id}: backend {backend}, {threads} thread(s)", file=sys.stderr, flush=True)
+        if args.parent_pid is not None:
+            _stop_when_gone(args.parent_pid)
         try:
             _wait_for_signal()
         finally:

@@ -290,3 +290,35 @@ def test_a_query_runs_only_on_workers_of_its_backend():
             request = {"tower": column([0, 0.01]).to_dict(), "samples": 50, "seed": 0, "backend": "pybullet",
                        "sensor_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
             same_estimate(answer, in_process(request, backend="pybullet"))
+
+
+def test_embedded_workers_do_not_outlive_a_killed_farm(tmp_path):
+    """SIGKILL the process that runs an embedded farm: its worker processes end by themselves."""
+    script = tmp_path / "farm.py"
+    script.write_text(
+        "import sys, time\n"
+        "from coordinator.embedded import EmbeddedFarm\n"
+        "with EmbeddedFarm(workers=1) as f:\n"
+        "    print(f.processes[0].pid, flush=True)\n"
+        "    time.sleep(120)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    farm = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        worker_pid = int(farm.stdout.readline())
+    finally:
+        farm.kill()
+        farm.wait()
+    _wait_until(lambda: not _alive(worker_pid), timeout=15)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is gone for our purpose
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
