@@ -54,6 +54,16 @@ class SimSettings:
     consecutive checks, or when ``horizon_s`` is reached without a fall.
     After a fall the simulation continues for ``fall_grace_s`` so that
     ``block_fell`` names every block the collapse carries, not only the first.
+
+    Details every backend follows: the run of quiet checks may begin before
+    ``settle_time_s`` (the rollout is called stood at the first check at or
+    after it that ends such a run); ``block_fell[i]`` means block i was over a
+    threshold at the first crossing or at the end of the grace period;
+    ``max_displacement_m`` and ``max_tilt_deg`` include the grace-period checks.
+    Friction: a block-block contact uses the blocks' own coefficients combined
+    by the engine's rule (equal coefficients are exact in both built-in engines;
+    mixed ones are not identical across engines), and the table takes the
+    coefficient of the block resting on it.
     """
 
     fall_displacement_m: float = 0.01
@@ -133,6 +143,8 @@ class RolloutOutcomes:
 
     @classmethod
     def concatenate(cls, parts: list["RolloutOutcomes"]) -> "RolloutOutcomes":
+        if not parts:
+            raise ValueError("nothing to concatenate: give at least one batch")
         with_poses = all(p.final_poses is not None for p in parts) and bool(parts)
         return cls(
             fell=np.concatenate([p.fell for p in parts]),
