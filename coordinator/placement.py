@@ -75,7 +75,7 @@ from .requests import (
 DEFAULT_GRID = 11
 DEFAULT_THRESHOLD = 0.9
 DEFAULT_SAMPLES_PER_CANDIDATE = 100
-DEFAULT_ALPHA = 0.05
+DEFAULT_ALPHA = 0.01  # per look; 0.05 let a near-threshold column flip (docs/placement.md)
 MAX_YAWS = 16
 FIRST_LOOKS = (10, 20, 30, 50, 75)
 STRATEGIES = ("centroid", "argmax")
@@ -735,9 +735,10 @@ class PlacementPlan:
         Needed: outcomes below each open candidate's target that are neither
         simulated nor imputed. Per sample and yaw, with no stood outcome yet, the
         anchor (the unknown candidate with the best Laplace estimate so far, ties:
-        nearest the grid's centre, then the lower index) is simulated; if the sample
-        has fallen wherever it was tried and nothing stood, its needed outcomes are
-        simulated directly. Otherwise the needed candidates likely to stand (Laplace
+        nearest the grid's centre, then the lower index) is simulated; if it fell,
+        a 3 x 3 spread of lattice points over the grid; if nothing stood there
+        either, the sample's needed outcomes are simulated directly.
+        Otherwise the needed candidates likely to stand (Laplace
         estimate >= 0.5) ask for the vertices of their convex hull (if those stand,
         all of them are imputed), and each needed candidate u unlikely to stand asks
         for the lattice midpoint between u and its nearest known-stood candidate (u
@@ -764,8 +765,15 @@ class PlacementPlan:
                 col_known = self._known_mat[cols, k]
                 stood = cols[col_known == 1]
                 if not len(stood):
-                    if np.any(self._sim[cols, k] == 0):
-                        probe[wanted, k] = True
+                    tried = int(np.sum(self._sim[cols, k] >= 0))
+                    if tried > 1:
+                        probe[wanted, k] = True  # fell at the anchor and the spread: simulate directly
+                        continue
+                    if tried == 1:
+                        # The anchor fell: a spread of 3 x 3 lattice points over the grid, to find a stood one.
+                        q = np.unique(np.rint(np.array([1, 3, 5]) * (n - 1) / 6.0).astype(np.int64))
+                        spread = cols[0] + (q[:, None] * n + q[None, :]).ravel()
+                        probe[spread[self._known_mat[spread, k] < 0], k] = True
                         continue
                     open_ = cols[col_known < 0]
                     dist = np.abs(self._lattice[open_] - centre).sum(axis=1)
@@ -1008,7 +1016,14 @@ def format_placement(answer: dict[str, Any]) -> str:
     mode = "adaptive" if answer["adaptive"] else "exhaustive"
     lines.append(
         f"  {len(answer['cleared'])}/{n_cand} candidates cleared {answer['threshold']:g} ({answer['strategy']}); "
-        f"{answer['rollouts']} rollouts ({mode}; exhaustive {answer['rollouts_exhaustive']}), "
+        f"{answer.get('rollouts_simulated', answer['rollouts'])} rollouts simulated ({mode}; exhaustive {answer['rollouts_exhaustive']}), "
         f"{answer.get('backend', '?')}, seed {answer['seed']}, {answer.get('elapsed_s', 0):.2f} s"
     )
+    if answer.get("impute") == "convex" and "outcomes" in answer:
+        o = answer["outcomes"]
+        lines.append(
+            f"  convex imputation: {answer['rollouts_simulated']} rollouts simulated; of the {o['simulated'] + o['imputed']} "
+            f"grid outcomes the estimates use, {o['simulated']} simulated and {o['imputed']} imputed "
+            f"({answer['imputation_conflicts']} convexity conflicts among the simulated)"
+        )
     return "\n".join(lines)

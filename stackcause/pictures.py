@@ -201,7 +201,7 @@ def placement_picture(tower: Tower, answer: dict[str, Any], path: str | Path, ti
     fig.suptitle(
         (title + ": " if title else "")
         + f"{what} pose P(stands) = {chosen['p_stable']:.3f} [{lo:.3f}, {hi:.3f}] ({answer['strategy']}, "
-        f"{answer['rollouts']} rollouts, {'adaptive' if answer['adaptive'] else 'exhaustive'})"
+        f"{answer.get('rollouts_simulated', answer['rollouts'])} rollouts, {'adaptive' if answer['adaptive'] else 'exhaustive'})"
     )
     fig.tight_layout(rect=(0, 0, 1, 0.94))
     path = Path(path)

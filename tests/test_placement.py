@@ -118,9 +118,13 @@ def test_adaptive_and_exhaustive_give_the_same_decision(mujoco, impute):
             assert a["cleared"] == e["cleared"]
         total_adaptive += adaptive["rollouts_simulated"]
         total_exhaustive += exhaustive["rollouts_simulated"]
-    # At a cap of 40 little can be saved (a candidate needs 29 straight stands to be called
-    # above 0.9); the savings at the real size are measured in bench/bench_placement.py.
-    assert total_adaptive < total_exhaustive
+    # At a cap of 40 per-candidate stopping alone saves nothing on a plateau (at alpha 0.01 a
+    # candidate needs 44 straight stands to be called above 0.9, so it runs to the cap); imputation
+    # does. The savings at the real size are measured in bench/bench_placement.py.
+    if impute == "convex":
+        assert total_adaptive < total_exhaustive
+    else:
+        assert total_adaptive <= total_exhaustive
 
 
 def generated_towers_5x5():
@@ -195,6 +199,7 @@ def test_answer_does_not_depend_on_arrival_order_or_job_size(mujoco, impute, gri
 def test_stopping_rule():
     assert judge(10, 10, 100, 0.9, 0.05) is None  # 10 of 10 is not yet evidence of >= 0.9
     assert judge(29, 29, 100, 0.9, 0.05) == "above"  # CP lower bound 0.05 ** (1/29) = 0.902
+    assert judge(43, 43, 100, 0.9, 0.01) is None and judge(44, 44, 100, 0.9, 0.01) == "above"  # 0.01 ** (1/44) = 0.9006
     assert judge(5, 10, 100, 0.9, 0.05) == "below"
     assert judge(90, 95, 100, 0.9, 0.05) == "above"  # exact: the cap's estimate cannot drop below
     assert judge(88, 99, 100, 0.9, 0.05) == "below"  # exact: 11 falls, the cap's estimate cannot reach
