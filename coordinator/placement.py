@@ -715,15 +715,16 @@ class PlacementPlan:
                 if not len(stood) or not len(unknown):
                     continue
                 hull = lattice_hull(self._lattice[stood])
+                fell = cols[sim == 0]
+                if len(fell) and in_hull(hull, self._lattice[fell]).any():
+                    continue  # a convexity conflict in this sample: impute nothing more from it (counted in the answer)
                 inside = in_hull(hull, self._lattice[unknown])
                 self._known_mat[unknown[inside], k] = 1
                 rest = unknown[~inside]
-                for c in cols[sim == 0]:
+                for c in fell:
                     if not len(rest):
                         break
                     at = self._lattice[c]
-                    if in_hull(hull, at[None, :])[0]:
-                        continue  # a convexity conflict: counted in the answer, never used
                     beyond = in_shadow(hull, at, self._lattice[rest])
                     self._known_mat[rest[beyond], k] = 0
                     rest = rest[~beyond]

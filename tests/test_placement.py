@@ -159,6 +159,40 @@ def test_convex_imputation_matches_exhaustive_on_generated_towers(mujoco):
     assert sims < exhaustive_sims / 2 and imputed > 0
 
 
+def run_synthetic(plan, stands):
+    """Drive a plan with outcomes from stands(candidate, sample) instead of physics."""
+    step = plan.start()
+    pending = list(step.jobs)
+    simulated = 0
+    while step.answer is None:
+        job = pending.pop(0)
+        fell = np.array([not stands(c, k) for c, lo, hi in job.tag for k in range(lo, hi)])
+        simulated += len(fell)
+        outcomes = RolloutOutcomes.empty(len(fell), 3)
+        outcomes.fell = fell
+        step = plan.on_result(job, outcomes)
+        pending.extend(step.jobs)
+    return step.answer, simulated
+
+
+def test_non_convex_outcomes_are_reported_and_stop_imputation():
+    # A ring: every odd sample falls at the grid's centre only (not convex: stands all around it).
+    req = parse_placement(request(aligned(2), grid=5, samples_per_candidate=30), Limits())
+    n = 5
+
+    def stands(c, k):
+        return not (c < n * n and k % 2 == 1 and c == 12)
+
+    plan = PlacementPlan(req)
+    answer, simulated = run_synthetic(plan, stands)
+    assert answer["imputation_conflicts"] > 0 and answer["rollouts_simulated"] == simulated
+    # A conflicting sample imputes nothing after the conflict is seen: the centre's falls are all simulated.
+    assert (plan._sim[12, :plan.cands[12].used][1::2] == 0).all()
+    exhaustive, _ = run_synthetic(PlacementPlan(parse_placement({**request(aligned(2), grid=5, samples_per_candidate=30),
+                                                                 "exhaustive": True}, Limits())), stands)
+    assert exhaustive["imputation_conflicts"] == 15  # the full-grid check: one per odd sample
+
+
 def test_lattice_convexity_helpers():
     grid = np.array([(i, j) for j in range(5) for i in range(5)])
     square = lattice_hull(np.array([[1, 1], [3, 1], [1, 3], [3, 3], [2, 2]]))
