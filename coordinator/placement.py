@@ -80,6 +80,7 @@ MAX_YAWS = 16
 FIRST_LOOKS = (10, 20, 30, 50, 75)
 STRATEGIES = ("centroid", "argmax")
 IMPUTE_MODES = ("convex", "none")
+LIKELY_STAND = 0.5  # probe choice only (see PlacementPlan._probes); any value is sound
 FIT_TOLERANCE_M = 1e-9
 
 
@@ -781,12 +782,12 @@ class PlacementPlan:
                     order = np.lexsort((open_, dist, -p_hat[open_]))
                     probe[open_[order[0]], k] = True
                     continue
-                likely = wanted[p_hat[wanted] >= 0.5]
+                likely = wanted[p_hat[wanted] >= LIKELY_STAND]
                 if len(likely):
                     # Expand: the extreme points of the likely-stand set; if they stand, the hull imputes the rest.
                     ext = lattice_hull(self._lattice[likely])
                     probe[cols[0] + ext[:, 1] * n + ext[:, 0], k] = True
-                unlikely = wanted[p_hat[wanted] < 0.5]
+                unlikely = wanted[p_hat[wanted] < LIKELY_STAND]
                 if len(unlikely):
                     # Bisect from the stood side, so that a fall there is imputed beyond it.
                     lat_s, lat_u = self._lattice[stood], self._lattice[unlikely]
