@@ -2,24 +2,40 @@
 
 Imported only when a ``mujoco`` backend is created (see ``plugins.mujoco_backend``).
 
-One scene compiles to one MJCF model: a ground plane at z = 0 and one free-jointed
-box per block, with stiff contacts (pyramidal cone, Newton solver, condim 3).
-Rollouts of a batch are stepped together on :class:`mujoco.batch.Batch`, one
-check interval per call, and a rollout leaves the batch as soon as the
+Model. A scene compiles to one MJCF model: a table plane at z = 0 and one
+free-jointed box per block, with the block's mass and the inertia of a uniform
+box, condim 3, a pyramidal friction cone and the Newton solver.
+
+Contacts. MuJoCo 4's box-box collider misses or mis-measures contacts between
+faces that touch exactly (distance 0 is the boundary of "in contact"), and a
+resting tower is nothing but such faces: whole interfaces of a tower start
+without contact, the blocks above fall into each other for a step and the tower
+rocks. So every geom is inflated by ``contact_margin_m`` (MuJoCo adds the two
+geoms' margins), and each box is shrunk along the local axis that points up in
+its initial pose by ``contact_margin_m - contact_preload_m``: its top and bottom
+contact surfaces then sit ``contact_preload_m`` outside its true faces, so
+touching faces start slightly inside the contact band and settle with the
+blocks ~1 um apart. The side faces keep the full inflation; the tipping
+threshold therefore follows the true footprint. Stiff impedance
+(``solimp`` 0.999..0.9999) keeps an off-centre load from sagging the contacts
+into a tilt.
+
+Friction. MuJoCo combines the friction of two touching geoms by taking the
+larger, so block-on-block contacts use the larger of the two blocks' frictions.
+The table has friction 0 and loses that comparison: a block on the table uses
+its own friction, unless the ``table_friction`` option gives the table a value
+of its own (the table then has contact priority and its value is used as is).
+
+Stepping. Rollouts of a batch are stepped together on :class:`mujoco.batch.Batch`
+one check interval per call, and a rollout leaves the batch as soon as the
 termination rule of :class:`~stackcause.physics.SimSettings` calls it. Every
 rollout starts from a full reset of its state row (time, velocities and the
-solver warmstart included), so its outcome depends on its own initial pose only:
-not on the batch it shares, its position in it, or the thread count.
+solver warmstart included), so its outcome depends on its own initial pose only,
+not on the batch it shares, its position in it, or the thread count; the
+``loop`` driver (one plain ``mj_step`` loop per rollout) gives bit-identical
+results.
 
-Friction: MuJoCo combines the friction of two touching geoms by taking the larger.
-Block-on-block contacts therefore use the larger of the two blocks' frictions.
-The table has friction 0 and loses that comparison, so a block on the table uses
-its own friction, unless the ``table_friction`` option gives the table a
-friction of its own (the table then has contact priority and its value is used
-as is).
-
-Defaults (``timestep_s`` 2 ms, ``solref`` (0.005, 1), ``solimp`` (0.99, 0.999,
-0.001)) were chosen against the static centre-of-mass rule on uniform and
+Defaults were chosen against the static centre-of-mass rule on uniform and
 mixed-size towers; docs/engines-mujoco.md has the measurements.
 """
 
@@ -28,8 +44,9 @@ from __future__ import annotations
 import math
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass
-from typing import Any, Callable
+from dataclasses import dataclass, fields
+from functools import lru_cache
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -37,30 +54,32 @@ import numpy as np
 from stackcause.errors import InvalidInput, SimulationFailed
 from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, Scene, SimSettings
 
-try:  # MuJoCo >= 4.0; older releases fall back to the per-rollout loop driver
+try:  # MuJoCo >= 4.0; older releases can only use the loop driver
     from mujoco import batch as _mjbatch
 except ImportError:  # pragma: no cover - depends on the installed MuJoCo
     _mjbatch = None
 
 
 class InvalidOption(InvalidInput, ValueError):
-    """A backend option is missing a rule it must follow; ``field`` names it."""
+    """A backend option breaks its rule; ``field`` is ``backend.options.<name>``."""
+
+    def __init__(self, message: str, *, option: str, **details: Any):
+        super().__init__(message, field=f"backend.options.{option}", **details)
 
 
 @dataclass(frozen=True)
 class EngineOptions:
     """Validated options of one MuJoCo backend (see :func:`parse_options`)."""
 
-    timestep_s: float = 0.002
-    solref: tuple[float, float] = (0.005, 1.0)
-    solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
-    threads: int = 1
+    timestep_s: float = 0.01
+    solref: tuple[float, float] = (0.02, 1.0)
+    solimp: tuple[float, float, float] = (0.999, 0.9999, 0.001)
+    contact_margin_m: float = 2e-4
+    contact_preload_m: float = 1e-6
+    table_friction: float | None = None
     iterations: int = 100
     tolerance: float = 1e-8
-    table_friction: float | None = None
-    contact_margin_m: float = 1e-4
-    contact_preload_m: float = 1e-6
-    shrink_xy: bool = True
+    threads: int = 1
     driver: str = "batch"
     max_batch: int = 1024
     model_cache_size: int = 32
@@ -68,8 +87,8 @@ class EngineOptions:
 
 DRIVERS = ("batch", "loop")
 
-# MuJoCo warnings after which a rollout's state is no longer a simulation of the
-# scene: a bad acceleration makes mj_step reset the data, a full arena drops contacts.
+# After these warnings a rollout's state no longer simulates the scene: a bad
+# acceleration makes mj_step reset the data, a full arena drops contacts.
 _FATAL_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQACC,
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -77,100 +96,123 @@ _FATAL_WARNINGS = (
     mujoco.mjtWarning.mjWARN_CONTACTFULL,
     mujoco.mjtWarning.mjWARN_CNSTRFULL,
 )
+_FATAL_IDS = np.array([int(w) for w in _FATAL_WARNINGS])
 
 
 def _number(name: str, value: Any, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise InvalidOption(f"must be a number, got {value!r}", field=name)
-    if integer and float(value) != int(value):
-        raise InvalidOption(f"must be an integer, got {value!r}", field=name)
+        raise InvalidOption(f"must be a number, got {value!r}", option=name)
     value = float(value)
+    if integer and (not math.isfinite(value) or value != int(value)):
+        raise InvalidOption(f"must be an integer, got {value!r}", option=name)
     if not math.isfinite(value) or value < lo or value > hi or (lo_open and value == lo):
         bracket = "(" if lo_open else "["
-        raise InvalidOption(f"must be within {bracket}{lo}, {hi}], got {value}", field=name, limit=[lo, hi])
+        raise InvalidOption(f"must be within {bracket}{lo}, {hi}], got {value}", option=name, limit=[lo, hi])
     return value
 
 
 def _vector(name: str, value: Any, length: int) -> tuple[float, ...]:
-    if isinstance(value, str) or not hasattr(value, "__len__") or len(value) != length:
-        raise InvalidOption(f"must be a sequence of {length} numbers, got {value!r}", field=name)
-    return tuple(_number(f"{name}[{i}]", v, -math.inf, math.inf) for i, v in enumerate(value))
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != length:
+        raise InvalidOption(f"must be a sequence of {length} numbers, got {value!r}", option=name)
+    return tuple(_number(name, v, -math.inf, math.inf) for v in value)
 
 
 def parse_options(**options: Any) -> EngineOptions:
-    """Validate backend options; errors are :class:`InvalidOption` naming the option.
+    """Validate backend options; a bad one raises :class:`InvalidOption` naming it.
 
-    - ``timestep_s``: integration step in seconds, (0, 0.02].
+    - ``timestep_s``: integration step, (0, 0.02] s.
     - ``solref``: (time constant s, damping ratio) of every contact. The time
       constant must be at least 2 * ``timestep_s``: MuJoCo silently raises a
       smaller one to that, so the option would not mean what it says.
     - ``solimp``: (dmin, dmax, width m) of every contact, 0 < dmin <= dmax < 1.
-    - ``threads``: threads of the native batch stepping (0 = all CPUs).
-    - ``iterations`` / ``tolerance``: Newton solver limits.
+    - ``contact_margin_m`` / ``contact_preload_m``: contact inflation and how far
+      outside the true top and bottom faces the contact surfaces sit (see the
+      module docstring); 0 <= preload <= margin <= 1 mm.
     - ``table_friction``: friction of the table, or None for each block's own.
-    - ``driver``: "batch" (mujoco.batch) or "loop" (one mj_step loop per
-      rollout, the reference the batch driver is bit-identical to).
-    - ``max_batch``: rollouts stepped together at most.
+    - ``iterations`` / ``tolerance``: Newton solver limits.
+    - ``threads``: threads of the batch driver (0 = all CPUs).
+    - ``driver``: "batch" (mujoco.batch, the default where it exists) or "loop"
+      (one mj_step loop per rollout).
+    - ``max_batch``: most rollouts stepped together.
     - ``model_cache_size``: compiled scenes kept.
     """
-    known = {f for f in EngineOptions.__dataclass_fields__}
-    unknown = sorted(set(options) - known)
+    known = [f.name for f in fields(EngineOptions)]
+    unknown = sorted(set(options) - set(known))
     if unknown:
-        raise InvalidOption(
-            f"unknown MuJoCo backend option {unknown[0]!r}; known options: {', '.join(sorted(known))}",
-            field=unknown[0],
-        )
+        raise InvalidOption(f"is not a MuJoCo backend option; known options: {', '.join(known)}", option=unknown[0])
     out: dict[str, Any] = {}
     if "timestep_s" in options:
         out["timestep_s"] = _number("timestep_s", options["timestep_s"], 0.0, 0.02, lo_open=True)
-    timestep = out.get("timestep_s", EngineOptions.timestep_s)
     if "solref" in options:
         timeconst, dampratio = _vector("solref", options["solref"], 2)
         if not (timeconst > 0 and dampratio > 0):
-            raise InvalidOption(f"needs a positive time constant and damping ratio, got {options['solref']!r}", field="solref")
+            raise InvalidOption(
+                f"needs a positive time constant and damping ratio, got {options['solref']!r}", option="solref"
+            )
         out["solref"] = (timeconst, dampratio)
-    timeconst = out.get("solref", EngineOptions.solref)[0]
-    if timeconst < 2 * timestep - 1e-15:
-        raise InvalidOption(
-            f"time constant {timeconst} is below 2 * timestep_s = {2 * timestep}; MuJoCo would silently use "
-            f"{2 * timestep}: raise solref[0] or lower timestep_s",
-            field="solref",
-        )
     if "solimp" in options:
         dmin, dmax, width = _vector("solimp", options["solimp"], 3)
         if not (0 < dmin <= dmax < 1 and width > 0):
-            raise InvalidOption(f"needs 0 < dmin <= dmax < 1 and width > 0, got {options['solimp']!r}", field="solimp")
+            raise InvalidOption(f"needs 0 < dmin <= dmax < 1 and width > 0, got {options['solimp']!r}", option="solimp")
         out["solimp"] = (dmin, dmax, width)
-    if "threads" in options:
-        out["threads"] = int(_number("threads", options["threads"], 0, 1024, integer=True))
+    for name in ("contact_margin_m", "contact_preload_m"):
+        if name in options:
+            out[name] = _number(name, options[name], 0.0, 1e-3)
+    if options.get("table_friction") is not None:
+        out["table_friction"] = _number("table_friction", options["table_friction"], 0.0, 10.0)
     if "iterations" in options:
         out["iterations"] = int(_number("iterations", options["iterations"], 1, 10000, integer=True))
     if "tolerance" in options:
         out["tolerance"] = _number("tolerance", options["tolerance"], 0.0, 1e-2)
-    if options.get("table_friction") is not None:
-        out["table_friction"] = _number("table_friction", options["table_friction"], 0.0, 10.0)
-    if "contact_margin_m" in options:
-        out["contact_margin_m"] = _number("contact_margin_m", options["contact_margin_m"], 0.0, 1e-3)
-    if "contact_preload_m" in options:
-        out["contact_preload_m"] = _number("contact_preload_m", options["contact_preload_m"], 0.0, 1e-3)
-    if "shrink_xy" in options:
-        out["shrink_xy"] = bool(options["shrink_xy"])
-    margin = out.get("contact_margin_m", EngineOptions.contact_margin_m)
-    if out.get("contact_preload_m", EngineOptions.contact_preload_m) > margin:
-        raise InvalidOption(f"must not exceed contact_margin_m = {margin}", field="contact_preload_m")
+    if "threads" in options:
+        out["threads"] = int(_number("threads", options["threads"], 0, 1024, integer=True))
     if "driver" in options:
         if options["driver"] not in DRIVERS:
-            raise InvalidOption(f"must be one of {', '.join(DRIVERS)}, got {options['driver']!r}", field="driver")
-        if options["driver"] == "batch" and _mjbatch is None:
-            raise InvalidOption(f"MuJoCo {mujoco.__version__} has no mujoco.batch; use driver 'loop'", field="driver")
+            raise InvalidOption(f"must be one of {', '.join(DRIVERS)}, got {options['driver']!r}", option="driver")
         out["driver"] = options["driver"]
-    elif _mjbatch is None:  # pragma: no cover
+    elif _mjbatch is None:  # pragma: no cover - MuJoCo < 4
         out["driver"] = "loop"
     if "max_batch" in options:
         out["max_batch"] = int(_number("max_batch", options["max_batch"], 1, 1 << 20, integer=True))
     if "model_cache_size" in options:
-        out["model_cache_size"] = int(_number("model_cache_size", options["model_cache_size"], 1, 1 << 16, integer=True))
-    return EngineOptions(**out)
+        out["model_cache_size"] = int(
+            _number("model_cache_size", options["model_cache_size"], 1, 1 << 16, integer=True)
+        )
+
+    result = EngineOptions(**out)
+    if result.solref[0] < 2 * result.timestep_s * (1 - 1e-12):
+        raise InvalidOption(
+            f"time constant {result.solref[0]} is below 2 * timestep_s = {2 * result.timestep_s}, which MuJoCo "
+            "would silently use instead: raise solref[0] or lower timestep_s",
+            option="solref",
+        )
+    if result.contact_preload_m > result.contact_margin_m:
+        raise InvalidOption(
+            f"must not exceed contact_margin_m = {result.contact_margin_m}, got {result.contact_preload_m}",
+            option="contact_preload_m",
+        )
+    if result.driver == "batch" and _mjbatch is None:
+        raise InvalidOption(f"MuJoCo {mujoco.__version__} has no mujoco.batch; use driver 'loop'", option="driver")
+    if result.contact_margin_m > 0 and not _margins_add():
+        raise InvalidOption(
+            f"MuJoCo {mujoco.__version__} combines contact margins the pre-4.0 way; this backend's contact "
+            "calibration needs MuJoCo >= 4.0 (or pass contact_margin_m=0 and contact_preload_m=0, less accurate)",
+            option="contact_margin_m",
+        )
+    return result
+
+
+@lru_cache(maxsize=1)
+def _margins_add() -> bool:
+    """Whether two geoms' margins add up (MuJoCo >= 4 semantics: margin is inflation)."""
+    probe = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="plane" size="0 0 1" margin="0.001"/>'
+        '<body pos="0 0 0.1"><freejoint/><geom type="box" size="0.1 0.1 0.1" margin="0.001"/></body>'
+        "</worldbody></mujoco>"
+    )
+    data = mujoco.MjData(probe)
+    mujoco.mj_forward(probe, data)
+    return data.ncon > 0 and abs(data.contact[0].includemargin - 0.002) < 1e-9
 
 
 def _fmt(values: tuple[float, ...] | float) -> str:
@@ -179,56 +221,64 @@ def _fmt(values: tuple[float, ...] | float) -> str:
     return repr(float(values))
 
 
-def validate_scene(scene: Scene) -> None:
+def validate_scene(scene: Scene, options: EngineOptions | None = None) -> None:
     if not isinstance(scene, Scene):
         raise InvalidInput(f"must be a Scene, got {type(scene).__name__}", field="scene")
     if scene.n_blocks == 0:
         raise InvalidInput("has no blocks", field="scene.bodies")
+    shrink = 0.0 if options is None else options.contact_margin_m - options.contact_preload_m
     for i, body in enumerate(scene.bodies):
         where = f"scene.bodies[{i}]"
-        if len(body.size_m) != 3 or not all(math.isfinite(s) and s > 0 for s in body.size_m):
+        size = tuple(body.size_m)
+        if len(size) != 3 or not all(math.isfinite(s) and s > 0 for s in size):
             raise InvalidInput(f"size_m must be 3 positive extents, got {body.size_m!r}", field=f"{where}.size_m")
+        if min(size) <= 4 * shrink:
+            raise InvalidInput(f"size_m {size} is too thin for contact margins of {shrink} m", field=f"{where}.size_m")
         if not (math.isfinite(body.mass_kg) and body.mass_kg > 0):
             raise InvalidInput(f"mass_kg must be positive, got {body.mass_kg!r}", field=f"{where}.mass_kg")
         if not (math.isfinite(body.friction) and body.friction >= 0):
             raise InvalidInput(f"friction must be >= 0, got {body.friction!r}", field=f"{where}.friction")
 
 
-def scene_mjcf(scene: Scene, options: EngineOptions) -> str:
+def scene_mjcf(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | None = None) -> str:
     """The MJCF of one scene: the table plane and one free box per block.
 
-    Bodies are named ``b0``, ``b1``, ... in scene order, so body i + 1 of the model
-    and joint i are block i. Blocks start at rest in their default pose; every
-    rollout overwrites the pose.
+    Bodies are named ``b0``, ``b1``, ... in scene order, so joint i (qpos[7i:7i+7])
+    is block i. ``up_axes[i]`` is the local axis (0, 1, 2) of block i that points
+    up in its initial pose (default 2, lying flat); that axis is the one shrunk
+    to offset the contact margin. Every rollout overwrites the default pose.
     """
-    validate_scene(scene)
-    if options.table_friction is None:
-        table = 'friction="0 0 0" margin="0"'
-    else:
-        table = f'friction="{_fmt(options.table_friction)} 0 0" priority="1" margin="0"'
+    validate_scene(scene, options)
+    up_axes = up_axes or (2,) * scene.n_blocks
+    table = 'friction="0 0 0"'
+    if options.table_friction is not None:
+        table = f'friction="{_fmt(options.table_friction)} 0 0" priority="1"'
+    shrink = options.contact_margin_m - options.contact_preload_m
     lines = [
         '<mujoco model="stackcause">',
-        f'  <option timestep="{_fmt(options.timestep_s)}" gravity="0 0 -9.81" cone="pyramidal" solver="Newton"'
-        f' iterations="{options.iterations}" tolerance="{_fmt(options.tolerance)}"/>',
+        f'  <option timestep="{_fmt(options.timestep_s)}" gravity="0 0 -9.81" integrator="Euler"'
+        f' cone="pyramidal" solver="Newton" iterations="{options.iterations}" tolerance="{_fmt(options.tolerance)}"/>',
         "  <default>",
         f'    <geom condim="3" solref="{_fmt(options.solref)}" solimp="{_fmt(options.solimp)}"'
         f' margin="{_fmt(options.contact_margin_m)}"/>',
         "  </default>",
         "  <worldbody>",
-        f'    <geom name="table" type="plane" size="0 0 1" {table}/>',
+        # margin 0: the table-box margin is then the box's alone, as for its top face
+        f'    <geom name="table" type="plane" size="0 0 1" margin="0" {table}/>',
     ]
     z = 0.0
-    skin = options.contact_margin_m - options.contact_preload_m
     for i, body in enumerate(scene.bodies):
-        half = tuple(0.5 * float(s) for s in body.size_m)
+        half = [0.5 * float(s) for s in body.size_m]
         mass = float(body.mass_kg)
         inertia = tuple(mass / 3.0 * (half[(k + 1) % 3] ** 2 + half[(k + 2) % 3] ** 2) for k in range(3))
+        collision = list(half)
+        collision[up_axes[i]] -= shrink
         z += half[2]
         lines += [
             f'    <body name="b{i}" pos="0 0 {_fmt(z)}">',
             f'      <freejoint name="j{i}"/>',
             f'      <inertial pos="0 0 0" mass="{_fmt(mass)}" diaginertia="{_fmt(inertia)}"/>',
-            f'      <geom name="g{i}" type="box" size="{_fmt(tuple(h - skin if (k == 2 or options.shrink_xy) else h for k, h in enumerate(half)))}"'
+            f'      <geom name="g{i}" type="box" size="{_fmt(tuple(collision))}"'
             f' friction="{_fmt(float(body.friction))} 0 0"/>',
             "    </body>",
         ]
@@ -237,17 +287,25 @@ def scene_mjcf(scene: Scene, options: EngineOptions) -> str:
     return "\n".join(lines) + "\n"
 
 
-def compile_scene(scene: Scene, options: EngineOptions) -> mujoco.MjModel:
+def compile_scene(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | None = None) -> mujoco.MjModel:
     try:
-        return mujoco.MjModel.from_xml_string(scene_mjcf(scene, options))
+        return mujoco.MjModel.from_xml_string(scene_mjcf(scene, options, up_axes))
     except ValueError as exc:  # the MJCF compiler's errors
         raise SimulationFailed(f"MuJoCo could not compile the scene: {exc}", field="scene") from exc
 
 
+def up_axes_of(poses: np.ndarray) -> np.ndarray:
+    """(R, n) index of each block's local axis closest to world up, from (R, n, 7) poses."""
+    q = poses[..., 3:7] / np.linalg.norm(poses[..., 3:7], axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    # world z in block coordinates: the third row of the rotation matrix
+    up = np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1)
+    return np.argmax(np.abs(up), axis=-1).astype(np.int8)
+
+
 def poses_to_qpos(poses: np.ndarray) -> np.ndarray:
     """(R, n, 7) poses [x y z qx qy qz qw] -> (R, 7n) free-joint qpos [x y z qw qx qy qz]."""
-    quat = poses[..., 3:7]
-    quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    quat = poses[..., 3:7] / np.linalg.norm(poses[..., 3:7], axis=-1, keepdims=True)
     qpos = np.concatenate([poses[..., 0:3], quat[..., 3:4], quat[..., 0:3]], axis=-1)
     return np.ascontiguousarray(qpos.reshape(poses.shape[0], -1))
 
@@ -259,15 +317,17 @@ def qpos_to_poses(qpos: np.ndarray, n_blocks: int) -> np.ndarray:
 
 
 def validate_poses(scene: Scene, poses: Any) -> np.ndarray:
-    poses = np.asarray(poses, dtype=np.float64)
+    try:
+        poses = np.asarray(poses, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(f"must be an array of numbers: {exc}", field="poses") from None
     if poses.ndim != 3 or poses.shape[1:] != (scene.n_blocks, POSE_WIDTH):
         raise InvalidInput(
             f"must have shape (rollouts, {scene.n_blocks}, {POSE_WIDTH}), got {poses.shape}", field="poses"
         )
     if not np.isfinite(poses).all():
         raise InvalidInput("must be finite", field="poses")
-    norms = np.linalg.norm(poses[..., 3:7], axis=-1)
-    if (norms < 1e-6).any():
+    if (np.linalg.norm(poses[..., 3:7], axis=-1) < 1e-6).any():
         raise InvalidInput("has a zero orientation quaternion", field="poses")
     return poses
 
@@ -275,7 +335,7 @@ def validate_poses(scene: Scene, poses: Any) -> np.ndarray:
 def tilt_rad(quat0: np.ndarray, quat: np.ndarray) -> np.ndarray:
     """Rotation angle between MuJoCo quaternions [w x y z] (..., 4), in radians.
 
-    Computed from the relative rotation conj(q0) * q with atan2, which stays
+    Taken from the relative rotation conj(q0) * q with atan2, which stays
     accurate for tiny angles where acos(|q0 . q|) loses half the digits.
     """
     w0, v0 = quat0[..., 0], quat0[..., 1:4]
@@ -285,13 +345,21 @@ def tilt_rad(quat0: np.ndarray, quat: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(np.linalg.norm(v, axis=-1), np.abs(w))
 
 
+def _steps(seconds: float, timestep_s: float) -> int:
+    # the first whole step at or after `seconds`, forgiving float noise in seconds / dt
+    return int(math.ceil(seconds / timestep_s - 1e-9))
+
+
 class Termination:
     """The termination rule of :class:`SimSettings` over a batch of rollouts.
 
-    A vectorised state machine: :meth:`check` takes the state of the rollouts
-    still running after ``steps_per_check`` more steps and says which of them
-    are finished. Time is kept in whole steps so that every backend instance
-    and driver checks at exactly the same instants.
+    A vectorised state machine. Check j (j = 1, 2, ...) comes after
+    :meth:`steps_at` (j) steps, ``ceil(j * check_interval_s / timestep_s)`` (one
+    step per check if the interval is shorter than a step), so checks stay on the
+    nominal grid; time is kept in whole steps, so every driver checks at exactly
+    the same instants. :meth:`check` takes the state of rollouts ``ids`` at check
+    j and says which of them are now finished. After a fall a rollout runs on to
+    the first check at least ``fall_grace_s`` later, even past ``horizon_s``.
     """
 
     def __init__(self, qpos0: np.ndarray, n_blocks: int, settings: SimSettings, timestep_s: float):
@@ -299,7 +367,6 @@ class Termination:
         self.n = n_blocks
         self.settings = settings
         self.dt = timestep_s
-        self.steps_per_check = max(1, int(round(settings.check_interval_s / timestep_s)))
         self.settle_steps = _steps(settings.settle_time_s, timestep_s)
         self.horizon_steps = _steps(settings.horizon_s, timestep_s)
         self.grace_steps = _steps(settings.fall_grace_s, timestep_s)
@@ -307,8 +374,6 @@ class Termination:
         q0 = qpos0.reshape(rollouts, n_blocks, 7)
         self.pos0 = q0[..., 0:3].copy()
         self.quat0 = q0[..., 3:7].copy()
-        self.step = np.zeros(rollouts, dtype=np.int64)
-        self.active = np.ones(rollouts, dtype=bool)
         self.fell = np.zeros(rollouts, dtype=bool)
         self.fall_step = np.full(rollouts, -1, dtype=np.int64)
         self.slow_checks = np.zeros(rollouts, dtype=np.int64)
@@ -318,11 +383,19 @@ class Termination:
         self.max_tilt = np.zeros(rollouts)
         self.final_qpos = qpos0.copy()
 
-    def check(self, ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        """Advance rollouts ``ids`` by one check; return the mask of those now finished."""
+    def steps_at(self, check: int) -> int:
+        """Steps from the start to check number ``check`` (1-based)."""
+        ratio = self.settings.check_interval_s / self.dt
+        return check if ratio <= 1 else int(math.ceil(check * ratio - 1e-9))
+
+    def steps_before(self, check: int) -> int:
+        """Steps between check ``check - 1`` and check ``check``."""
+        return self.steps_at(check) - self.steps_at(check - 1)
+
+    def check(self, ids: np.ndarray, check: int, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """Rollouts ``ids`` at check number ``check``: return the mask of those now finished."""
         s = self.settings
-        self.step[ids] += self.steps_per_check
-        step = self.step[ids]
+        step = self.steps_at(check)
         q = qpos.reshape(len(ids), self.n, 7)
         v = qvel.reshape(len(ids), self.n, 6)
         disp = np.linalg.norm(q[..., 0:3] - self.pos0[ids], axis=-1)
@@ -334,7 +407,8 @@ class Termination:
         falling = self.fell[ids]
         newly = ~falling & over.any(axis=1)
         self.fell[ids[newly]] = True
-        self.fall_step[ids[newly]] = step[newly]
+        self.fall_step[ids[newly]] = step
+        self.block_fell[ids[newly]] = over[newly]  # the blocks that made it fall
         falling |= newly
 
         slow = (np.linalg.norm(v[..., 0:3], axis=-1) < s.rest_linear_speed_m_s) & (
@@ -348,12 +422,10 @@ class Termination:
         )
         grace_over = falling & (step >= self.fall_step[ids] + self.grace_steps)
         done = stood | grace_over
-        done_ids = ids[done]
-        self.active[done_ids] = False
-        self.end_step[ids[stood]] = step[stood]
+        self.end_step[ids[stood]] = step
         self.end_step[ids[grace_over]] = self.fall_step[ids[grace_over]]
-        self.block_fell[ids[grace_over]] = over[grace_over]
-        self.final_qpos[done_ids] = qpos[done]
+        self.block_fell[ids[grace_over]] |= over[grace_over]  # ... and those the collapse carried
+        self.final_qpos[ids[done]] = qpos[done]
         return done
 
     def outcomes(self, record_final_poses: bool) -> RolloutOutcomes:
@@ -367,21 +439,16 @@ class Termination:
         )
 
 
-def _steps(seconds: float, timestep_s: float) -> int:
-    # the first whole step at or after `seconds`, forgiving float noise in seconds / dt
-    return int(math.ceil(seconds / timestep_s - 1e-9))
-
-
-class _SceneSim:
-    """One compiled scene and the engine state it reuses across calls."""
+class _SceneModel:
+    """One compiled scene and the engine state reused across calls."""
 
     def __init__(self, model: mujoco.MjModel, options: EngineOptions):
         self.model = model
         self.options = options
-        self._batch = None
+        self._batch: Any = None
         self._data: mujoco.MjData | None = None
 
-    def batch(self, nsim: int):
+    def batch(self, nsim: int) -> Any:
         if self._batch is None or self._batch.nsim < nsim:
             self._batch = _mjbatch.Batch(self.model, nsim=nsim, nthread=self.options.threads)
         return self._batch
@@ -393,13 +460,17 @@ class _SceneSim:
 
 
 class MujocoBackend(PhysicsBackend):
-    """MuJoCo rollouts of stacked boxes; options as :func:`parse_options`."""
+    """MuJoCo rollouts of stacked boxes; options as :func:`parse_options`.
+
+    Safe to share between threads (calls are serialised); each process should
+    have its own backend.
+    """
 
     name = "mujoco"
 
     def __init__(self, **options: Any):
         self.options = parse_options(**options)
-        self._scenes: OrderedDict[Scene, _SceneSim] = OrderedDict()
+        self._models: OrderedDict[tuple[Scene, tuple[int, ...]], _SceneModel] = OrderedDict()
         self._lock = threading.Lock()
         self._closed = False
 
@@ -414,92 +485,118 @@ class MujocoBackend(PhysicsBackend):
             "timestep_s": o.timestep_s,
             "integrator": "euler",
             "solver": "newton",
-            "cone": "pyramidal",
-            "condim": 3,
             "iterations": o.iterations,
             "tolerance": o.tolerance,
+            "cone": "pyramidal",
+            "condim": 3,
             "solref": list(o.solref),
             "solimp": list(o.solimp),
-            "friction": "max of the two geoms; table "
-            + ("uses each block's friction" if o.table_friction is None else f"{o.table_friction} (priority)"),
+            "contact_margin_m": o.contact_margin_m,
+            "contact_preload_m": o.contact_preload_m,
+            "friction": "larger of the two geoms'; table: "
+            + ("each block's own" if o.table_friction is None else f"{o.table_friction} (priority)"),
         }
 
     def close(self) -> None:
         with self._lock:
-            self._scenes.clear()
+            self._models.clear()
             self._closed = True
 
-    def model(self, scene: Scene) -> mujoco.MjModel:
-        """The compiled model of ``scene`` (cached)."""
-        return self._scene(scene).model
+    def model(self, scene: Scene, up_axes: tuple[int, ...] | None = None) -> mujoco.MjModel:
+        """The compiled model of ``scene`` (cached), for blocks lying with ``up_axes`` up."""
+        with self._lock:
+            return self._model(scene, tuple(up_axes or (2,) * scene.n_blocks)).model
 
-    def _scene(self, scene: Scene) -> _SceneSim:
-        sim = self._scenes.get(scene)
-        if sim is None:
-            sim = _SceneSim(compile_scene(scene, self.options), self.options)
-            self._scenes[scene] = sim
-            while len(self._scenes) > self.options.model_cache_size:
-                self._scenes.popitem(last=False)
+    def _model(self, scene: Scene, up_axes: tuple[int, ...]) -> _SceneModel:
+        key = (scene, up_axes)
+        entry = self._models.get(key)
+        if entry is None:
+            entry = _SceneModel(compile_scene(scene, self.options, up_axes), self.options)
+            self._models[key] = entry
+            while len(self._models) > self.options.model_cache_size:
+                self._models.popitem(last=False)
         else:
-            self._scenes.move_to_end(scene)
-        return sim
+            self._models.move_to_end(key)
+        return entry
 
     def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings) -> RolloutOutcomes:
         if not isinstance(settings, SimSettings):
             raise InvalidInput(f"must be SimSettings, got {type(settings).__name__}", field="settings")
-        validate_scene(scene)
+        validate_scene(scene, self.options)
         poses = validate_poses(scene, poses)
+        rollouts, n = poses.shape[0], scene.n_blocks
+        out = RolloutOutcomes.empty(rollouts, n, settings.record_final_poses)
+        if rollouts == 0:
+            return out
+        run = _run_batch if self.options.driver == "batch" else _run_loop
+        # rollouts whose blocks lie on different faces need different models
+        axes = up_axes_of(poses)
+        groups, group_of = np.unique(axes, axis=0, return_inverse=True)
+        group_of = group_of.reshape(-1)
         with self._lock:
             if self._closed:
                 raise SimulationFailed("the MuJoCo backend is closed", field="backend")
-            sim = self._scene(scene)
-            run: Callable[..., RolloutOutcomes] = _run_batch if self.options.driver == "batch" else _run_loop
-            parts = []
-            for start in range(0, poses.shape[0], self.options.max_batch):
-                chunk = poses[start : start + self.options.max_batch]
-                parts.append(run(sim, scene.n_blocks, poses_to_qpos(chunk), settings))
-        if not parts:
-            return RolloutOutcomes.empty(0, scene.n_blocks, settings.record_final_poses)
-        return parts[0] if len(parts) == 1 else RolloutOutcomes.concatenate(parts)
+            for g, group_axes in enumerate(groups):
+                entry = self._model(scene, tuple(int(a) for a in group_axes))
+                rows = np.flatnonzero(group_of == g)
+                for start in range(0, rows.size, self.options.max_batch):
+                    sel = rows[start : start + self.options.max_batch]
+                    part = run(entry, n, poses_to_qpos(poses[sel]), settings, sel)
+                    out.fell[sel] = part.fell
+                    out.block_fell[sel] = part.block_fell
+                    out.max_displacement_m[sel] = part.max_displacement_m
+                    out.max_tilt_deg[sel] = part.max_tilt_deg
+                    out.sim_time_s[sel] = part.sim_time_s
+                    if out.final_poses is not None:
+                        out.final_poses[sel] = part.final_poses
+        return out
 
 
-def _run_batch(sim: _SceneSim, n_blocks: int, qpos0: np.ndarray, settings: SimSettings) -> RolloutOutcomes:
+def _run_batch(
+    entry: _SceneModel, n_blocks: int, qpos0: np.ndarray, settings: SimSettings, rows: np.ndarray
+) -> RolloutOutcomes:
     rollouts = qpos0.shape[0]
-    term = Termination(qpos0, n_blocks, settings, sim.options.timestep_s)
-    batch = sim.batch(rollouts)
+    term = Termination(qpos0, n_blocks, settings, entry.options.timestep_s)
+    batch = entry.batch(rollouts)
     ids = np.arange(rollouts, dtype=np.int32)
     qpos, qvel, warning = batch.bind("qpos"), batch.bind("qvel"), batch.warning
-    fatal = np.array([int(w) for w in _FATAL_WARNINGS])
     try:
         batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         qpos[:rollouts] = qpos0
+        check = 0
         while ids.size:
-            batch.step(ids, nstep=term.steps_per_check)
-            bad = (warning[ids][:, fatal, 1] > 0).any(axis=1)
+            check += 1
+            batch.step(ids, nstep=term.steps_before(check))
+            bad = (warning[ids][:, _FATAL_IDS, 1] > 0).any(axis=1)
             if bad.any():
-                _fail(ids[bad][0], warning[ids[bad][0]], term.step[ids[bad][0]] + term.steps_per_check)
-            done = term.check(ids, qpos[ids], qvel[ids])
+                first = int(ids[np.argmax(bad)])
+                _fail(int(rows[first]), warning[first], term.steps_at(check))
+            done = term.check(ids, check, qpos[ids], qvel[ids])
             ids = ids[~done]
     except _mjbatch.SimulationError as exc:
-        raise SimulationFailed(f"MuJoCo failed in rollouts {list(exc.ids[:5])}: {exc}") from exc
+        where = [int(rows[i]) for i in exc.ids[:5]]
+        raise SimulationFailed(f"MuJoCo failed in rollouts {where}: {exc}", rollout=where[0]) from exc
     return term.outcomes(settings.record_final_poses)
 
 
-def _run_loop(sim: _SceneSim, n_blocks: int, qpos0: np.ndarray, settings: SimSettings) -> RolloutOutcomes:
-    model, data = sim.model, sim.data()
-    term = Termination(qpos0, n_blocks, settings, sim.options.timestep_s)
+def _run_loop(
+    entry: _SceneModel, n_blocks: int, qpos0: np.ndarray, settings: SimSettings, rows: np.ndarray
+) -> RolloutOutcomes:
+    model, data = entry.model, entry.data()
+    term = Termination(qpos0, n_blocks, settings, entry.options.timestep_s)
     for i in range(qpos0.shape[0]):
         mujoco.mj_resetData(model, data)
         data.qpos[:] = qpos0[i]
         ids = np.array([i])
+        check = 0
         while True:
-            for _ in range(term.steps_per_check):
+            check += 1
+            for _ in range(term.steps_before(check)):
                 mujoco.mj_step(model, data)
-            counts = np.array([data.warning[int(w)].number for w in _FATAL_WARNINGS])
-            if counts.any():
-                warn = np.array([[data.warning[k].lastinfo, data.warning[k].number] for k in range(len(data.warning))])
-                _fail(i, warn, term.step[i] + term.steps_per_check)
-            if term.check(ids, data.qpos[None, :], data.qvel[None, :])[0]:
+            if any(data.warning[int(w)].number for w in _FATAL_WARNINGS):
+                counts = np.array([[w.lastinfo, w.number] for w in data.warning])
+                _fail(int(rows[i]), counts, term.steps_at(check))
+            if term.check(ids, check, data.qpos[None, :], data.qvel[None, :])[0]:
                 break
     return term.outcomes(settings.record_final_poses)
 
@@ -507,7 +604,7 @@ def _run_loop(sim: _SceneSim, n_blocks: int, qpos0: np.ndarray, settings: SimSet
 def _fail(rollout: int, warning: np.ndarray, step: int) -> None:
     names = [w.name for w in _FATAL_WARNINGS if warning[int(w), 1] > 0]
     raise SimulationFailed(
-        f"MuJoCo diverged in rollout {int(rollout)} by step {int(step)} ({', '.join(names)}); "
-        "the initial poses may interpenetrate, or the timestep is too large for this tower",
-        rollout=int(rollout),
+        f"MuJoCo diverged in rollout {rollout} by step {step} ({', '.join(names)}); check its initial poses "
+        "(deep interpenetration, absurd values) or lower timestep_s",
+        rollout=rollout,
     )
