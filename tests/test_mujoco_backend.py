@@ -215,7 +215,8 @@ def test_closed_backend_refuses_to_simulate():
 
 
 @pytest.mark.parametrize("driver", ["batch", "loop"])
-def test_a_diverging_rollout_raises_simulation_failed_naming_it(driver):
+def test_a_diverging_rollout_raises_simulation_failed_naming_it(driver, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warning to MUJOCO_LOG.TXT in the working directory
     scene = cube_scene(2)
     poses = np.repeat(column(scene)[None], 3, axis=0)
     poses[2, 1, 0] = 1e11  # beyond MuJoCo's sane range: mj_step flags and resets it
