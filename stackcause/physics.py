@@ -59,7 +59,9 @@ class SimSettings:
     ``settle_time_s`` (the rollout is called stood at the first check at or
     after it that ends such a run); ``block_fell[i]`` means block i was over a
     threshold at the first crossing or at the end of the grace period;
-    ``max_displacement_m`` and ``max_tilt_deg`` include the grace-period checks.
+    ``max_displacement_m`` and ``max_tilt_deg`` include the grace-period checks,
+    which may run past ``horizon_s``; ``sim_time_s`` of a fall is the time of
+    its first crossing.
     Friction: a block-block contact uses the blocks' own coefficients combined
     by the engine's rule (equal coefficients are exact in both built-in engines;
     mixed ones are not identical across engines), and the table takes the
@@ -163,6 +165,9 @@ class PhysicsBackend(abc.ABC):
     - ``simulate`` is deterministic: the same scene, poses and settings give the
       same outcomes on every call, in any order, in any process.
     - ``poses`` has shape ``(R, scene.n_blocks, 7)``; the result has R rows.
+    - Poses rest exactly on their supports (the coordinator settles every
+      sampled state with :func:`stackcause.geometry.settle_heights`); the
+      engines are calibrated for that, not for the 1.5 mm a tower file tolerates.
     - Engine failures raise :class:`stackcause.errors.SimulationFailed`.
     """
 
