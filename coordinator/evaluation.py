@@ -42,7 +42,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from stackcause import geometry, statics
+from stackcause import geometry, statics, stats
 from stackcause.noise import ActuationNoise, SensorNoise, uniforms
 from stackcause.physics import BlockBody, PhysicsBackend, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_tower
@@ -80,8 +80,16 @@ class EvalConfig:
     threshold: float = 0.9
     offset_m: float = 0.006  # initial towers: each block's x, y offset from the one below, uniform in +-offset
     yaw_offset_rad: float = 0.05
+    # near-limit initial towers: the drawn offsets are scaled so that the tower's static margin
+    # (:func:`stackcause.statics.static_margin`) is uniform in lo..hi metres; None: offsets as drawn
+    margin_m: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        if self.margin_m is not None:
+            m_lo, m_hi = self.margin_m
+            if not (0 < m_lo <= m_hi < FOOTPRINT_M / 2):
+                raise ValueError(f"margin must be LO..HI metres with 0 < LO <= HI < {FOOTPRINT_M / 2:g}, "
+                                 f"got {m_lo:g}..{m_hi:g}")
         lo, hi = self.blocks
         if not (1 <= lo <= hi):
             raise ValueError(f"blocks must be K..M with 1 <= K <= M, got {lo}..{hi}")
@@ -95,6 +103,7 @@ class EvalConfig:
         d = asdict(self)
         d["blocks"] = list(self.blocks)
         d["strategies"] = list(self.strategies)
+        d["margin_m"] = list(self.margin_m) if self.margin_m is not None else None
         return d
 
 
@@ -118,27 +127,39 @@ def _cube(name: str, height: float, density_scale: float, friction: float = 0.5)
 
 
 def draw_episode(cfg: EvalConfig, e: int) -> Episode:
-    """The true initial tower and the blocks to place in episode e: a function of (seed, e) only."""
+    """The true initial tower and the blocks to place in episode e: a function of (seed, e) only.
+
+    Each level's x, y offset from the one below is uniform in +-``offset_m``. With ``margin_m`` = (lo, hi)
+    the tower is made near its static limit: a target margin is drawn uniformly in lo..hi and all the
+    offsets are scaled by one factor s >= 0 (found by bisection) so that the tower's static margin is the
+    target (towers of one block keep their margin, the half footprint).
+    """
     lo, hi = cfg.blocks
-    u = _u(cfg, TOWER_STREAM, e, 1 + 5 * hi)
+    u = _u(cfg, TOWER_STREAM, e, 2 + 5 * hi)  # u[1 + 5 * hi]: the target margin
     n = lo + min(hi - lo, int(u[0] * (hi - lo + 1)))
-    blocks, x, y = [], 0.0, 0.0
+    specs, steps = [], np.zeros((n, 2))
     for k in range(n):
         a = u[1 + 5 * k: 6 + 5 * k]
         if k > 0:
-            x += (2 * a[0] - 1) * cfg.offset_m
-            y += (2 * a[1] - 1) * cfg.offset_m
+            steps[k] = ((2 * a[0] - 1) * cfg.offset_m, (2 * a[1] - 1) * cfg.offset_m)
         yaw = (2 * a[2] - 1) * cfg.yaw_offset_rad
         b = _cube(f"b{k}", 0.045 + 0.01 * a[3], 0.8 + 0.4 * a[4])
-        b["position"] = [x, y, 0.0]
         b["orientation"] = [float(v) for v in geometry.yaw_quat(np.array(yaw))]
-        blocks.append(b)
-    sizes = np.array([b["size"] for b in blocks])
-    poses = np.array([b["position"] + b["orientation"] for b in blocks])
-    poses = geometry.settle_heights(sizes, poses)
-    for b, p in zip(blocks, poses):
-        b["position"] = [float(v) for v in p[:3]]
-    initial = parse_tower({"blocks": blocks})
+        specs.append(b)
+
+    def build(scale: float) -> Tower:
+        xy = np.cumsum(steps * scale, axis=0)
+        blocks = [{**b, "position": [float(xy[k, 0]), float(xy[k, 1]), 0.0]} for k, b in enumerate(specs)]
+        sizes = np.array([b["size"] for b in blocks])
+        poses = geometry.settle_heights(sizes, np.array([b["position"] + b["orientation"] for b in blocks]))
+        for b, p in zip(blocks, poses):
+            b["position"] = [float(v) for v in p[:3]]
+        return parse_tower({"blocks": blocks})
+
+    initial = build(1.0)
+    if cfg.margin_m is not None and n > 1 and np.any(steps):
+        target = cfg.margin_m[0] + u[1 + 5 * hi] * (cfg.margin_m[1] - cfg.margin_m[0])
+        initial = build(_scale_to_margin(build, target))
     w = _u(cfg, BLOCKS_STREAM, e, 2 * cfg.place)
     to_place = tuple(
         Block(**{"name": f"p{t}", "size_m": (FOOTPRINT_M, FOOTPRINT_M, 0.045 + 0.01 * w[2 * t]),
@@ -147,6 +168,28 @@ def draw_episode(cfg: EvalConfig, e: int) -> Episode:
         for t in range(cfg.place)
     )
     return Episode(e, initial, to_place)
+
+
+def _scale_to_margin(build: Callable[[float], Tower], target: float, iterations: int = 40) -> float:
+    """The offset scale s at which the built tower's static margin crosses ``target`` (bisection).
+
+    The margin is continuous in s, target-or-more at s = 0 (a straight column) and eventually negative, so
+    the bracket [0, S] (S doubled until the margin is below target) holds a crossing; the lower end is kept,
+    so the returned tower's margin is at least the target up to the bisection's resolution.
+    """
+    def margin(s: float) -> float:
+        m = statics.static_margin(build(s))
+        return -np.inf if m is None else float(m)
+
+    lo, hi = 0.0, 1.0
+    while margin(hi) >= target:
+        lo, hi = hi, hi * 2
+        if hi > 1e4:
+            return lo
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if margin(mid) >= target else (lo, mid)
+    return lo
 
 
 def yaw_of(q: np.ndarray) -> np.ndarray:
@@ -351,12 +394,17 @@ def metrics(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     y = [s["stood"] for s in steps]
     rollouts = [s["rollouts"] for s in steps]
     times = [s["decision_s"] for s in steps]
+    completed = sum(bool(ep["completed"]) for ep in episodes)
+    right = sum((pi >= 0.5) == bool(yi) for pi, yi in zip(p, y))
     return {
         "episodes": len(episodes),
         "placements": len(steps),
         "task_success": float(np.mean([ep["completed"] for ep in episodes])) if episodes else float("nan"),
+        "task_success_ci": list(stats.wilson_interval(completed, len(episodes))),
         "placement_success": float(np.mean(y)) if y else float("nan"),
+        "placement_success_ci": list(stats.wilson_interval(int(sum(map(bool, y))), len(y))),
         "accuracy": accuracy(p, y),
+        "accuracy_ci": list(stats.wilson_interval(right, len(y))),
         "brier": brier_score(p, y),
         "mean_p": float(np.mean(p)) if p else float("nan"),
         "calibration": calibration(p, y),
@@ -364,6 +412,34 @@ def metrics(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "rollouts_per_decision": float(np.mean(rollouts)) if rollouts else float("nan"),
         "seconds_per_decision": float(np.mean(times)) if times else float("nan"),
     }
+
+
+def sign_test_p(wins: int, losses: int) -> float:
+    """Exact two-sided sign test (McNemar's exact test) of wins against losses, ties dropped."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    k = min(wins, losses)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return float(min(1.0, 2 * tail))
+
+
+def paired_comparison(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Task success of strategy a against b on the same episodes: episodes only a completed (wins), only b
+    completed (losses), and the exact sign test's two-sided p-value of that split."""
+    done_b = {ep["episode"]: bool(ep["completed"]) for ep in b}
+    pairs = [(bool(ep["completed"]), done_b[ep["episode"]]) for ep in a if ep["episode"] in done_b]
+    wins = sum(x and not y for x, y in pairs)
+    losses = sum(y and not x for x, y in pairs)
+    return {"episodes": len(pairs), "wins": wins, "losses": losses, "ties": len(pairs) - wins - losses,
+            "p_value": sign_test_p(wins, losses)}
+
+
+def comparisons(records: dict[str, Sequence[dict[str, Any]]], reference: str = "centroid") -> dict[str, Any]:
+    """The reference strategy (the paper's threshold-centroid) paired against every other strategy."""
+    if reference not in records:
+        return {}
+    return {s: paired_comparison(records[reference], records[s]) for s in records if s != reference}
 
 
 # --- the loop (model through a client, world in-process) --------------------------------------------
@@ -495,6 +571,7 @@ def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int
         "episodes": initial,
         "skipped_episodes": skipped,
         "metrics": {s: metrics(records[s]) for s in cfg.strategies},
+        "comparisons": comparisons(records),
         "records": records,
         "elapsed_s": time.monotonic() - started,
     }
@@ -515,10 +592,13 @@ def format_results(results: dict[str, Any]) -> str:
     cfg = results["config"]
     lines = [
         f"evaluation: {cfg['episodes']} episodes, towers of {cfg['blocks'][0]}..{cfg['blocks'][1]} blocks + {cfg['place']} "
-        f"to place; sensor {cfg['sensor_sigma_m'] * 1000:g} mm, actuation {cfg['actuation_sigma_m'] * 1000:g} mm; "
+        f"to place (offsets +-{cfg['offset_m'] * 1000:g} mm"
+        + (f", static margin {cfg['margin_m'][0] * 1000:g}-{cfg['margin_m'][1] * 1000:g} mm" if cfg.get("margin_m") else "")
+        + f"); sensor {cfg['sensor_sigma_m'] * 1000:g} mm, actuation {cfg['actuation_sigma_m'] * 1000:g} mm; "
         f"model {cfg['model_backend']}, world {results['world_backend']}; grid {cfg['grid']}x{cfg['grid']}, cap "
         f"{cfg['samples_per_candidate']}, threshold {cfg['threshold']:g}, seed {cfg['seed']}",
         metrics_table(results["metrics"]),
+        *([comparisons_table(results["comparisons"])] if results.get("comparisons") else []),
         f"{results['world_rollouts']} world rollouts; {results['elapsed_s']:.1f} s"
         + (f"; skipped episodes (initial tower fell in the world): {results['skipped_episodes']}" if results["skipped_episodes"] else ""),
     ]
@@ -526,14 +606,28 @@ def format_results(results: dict[str, Any]) -> str:
 
 
 def metrics_table(m: dict[str, dict[str, Any]]) -> str:
-    rows = ["| strategy | task success | placement success | accuracy | Brier | mean P | rollouts/decision | s/decision |",
+    rows = ["| strategy | task success [95% CI] (episodes) | placement success [95% CI] (placements) | "
+            "accuracy [95% CI] | Brier | mean P | rollouts/decision | s/decision |",
             "|---|---|---|---|---|---|---|---|"]
+
+    def ci(v: dict[str, Any], key: str) -> str:
+        lo, hi = v.get(key + "_ci", (float("nan"), float("nan")))
+        return f"{v[key]:.2f} [{lo:.2f}, {hi:.2f}]"
+
     for s, v in m.items():
         rows.append(
-            f"| {s} | {v['task_success']:.2f} ({v['episodes']}) | {v['placement_success']:.2f} ({v['placements']}) | "
-            f"{v['accuracy']:.2f} | {v['brier']:.3f} | {v['mean_p']:.2f} | {v['rollouts_per_decision']:.0f} | "
+            f"| {s} | {ci(v, 'task_success')} ({v['episodes']}) | {ci(v, 'placement_success')} ({v['placements']}) | "
+            f"{ci(v, 'accuracy')} | {v['brier']:.3f} | {v['mean_p']:.2f} | {v['rollouts_per_decision']:.0f} | "
             f"{v['seconds_per_decision']:.2f} |"
         )
+    return "\n".join(rows)
+
+
+def comparisons_table(c: dict[str, dict[str, Any]], reference: str = "centroid") -> str:
+    rows = [f"| {reference} against | episodes | only {reference} completed | only the other completed | "
+            "both or neither | sign test p (two-sided) |", "|---|---|---|---|---|---|"]
+    for s, v in c.items():
+        rows.append(f"| {s} | {v['episodes']} | {v['wins']} | {v['losses']} | {v['ties']} | {v['p_value']:.3g} |")
     return "\n".join(rows)
 
 
@@ -549,6 +643,8 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps({"results": strip_answers(results),
+                                                  "sweep": [strip_answers(r) for r in sweep]}, indent=1))
     plt = _pyplot()
     cfg = results["config"]
     strategies = list(results["metrics"])
@@ -575,12 +671,19 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
     if sweep:
         fig, ax = plt.subplots(figsize=(6, 4.5))
         xs = [r["config"][sweep_axis] * 1000 for r in sweep]
-        for s in strategies:
-            ax.plot(xs, [r["metrics"][s]["task_success"] for r in sweep], marker="o", label=s)
+        for k, s in enumerate(strategies):
+            ys = np.array([r["metrics"][s]["task_success"] for r in sweep])
+            cis = np.array([r["metrics"][s].get("task_success_ci", (y, y)) for r, y in zip(sweep, ys)])
+            dx = (k - (len(strategies) - 1) / 2) * 0.06 * (max(xs) - min(xs) or 1) / max(len(xs), 1)
+            yerr = np.clip([ys - cis[:, 0], cis[:, 1] - ys], 0.0, None)  # Wilson ends can round past p
+            ax.errorbar(np.array(xs) + dx, ys, yerr=yerr, marker="o", capsize=2,
+                        linewidth=1, label=s)
         ax.set_xlabel(f"{sweep_axis.replace('_sigma_m', '')} sigma (mm)")
         ax.set_ylabel("task success (towers completed)")
         ax.set_ylim(-0.02, 1.02)
-        ax.set_title(f"success versus noise ({sweep[0]['config']['episodes']} episodes per point)", fontsize=10)
+        counts = sorted({r["metrics"][strategies[0]]["episodes"] for r in sweep})
+        ax.set_title(f"success versus noise ({'/'.join(map(str, counts))} episodes per point, 95% Wilson)",
+                     fontsize=10)
         ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "success_vs_noise.png", dpi=110)
@@ -606,7 +709,10 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
     md += [
         f"- episodes: {cfg['episodes']}, initial towers of {cfg['blocks'][0]}..{cfg['blocks'][1]} blocks "
         f"(5 cm footprint, heights 4.5-5.5 cm, x/y offsets up to {cfg['offset_m'] * 1000:g} mm per level, yaw up to "
-        f"{cfg['yaw_offset_rad']:g} rad), {cfg['place']} blocks to place per episode",
+        f"{cfg['yaw_offset_rad']:g} rad"
+        + (f"; offsets scaled so the static margin is uniform in {cfg['margin_m'][0] * 1000:g}-"
+           f"{cfg['margin_m'][1] * 1000:g} mm" if cfg.get("margin_m") else "")
+        + f"), {cfg['place']} blocks to place per episode",
         f"- noise: sensor {cfg['sensor_sigma_m'] * 1000:g} mm, actuation {cfg['actuation_sigma_m'] * 1000:g} mm (x and y)",
         f"- model: {cfg['model_backend']} on the farm; world: {results['world_backend']} in-process "
         f"({results['world_rollouts']} world rollouts)",
@@ -619,16 +725,25 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
         "",
         metrics_table(results["metrics"]),
         "",
+        "Intervals: 95% Wilson score intervals. Every strategy sees the same episodes, so the comparison below "
+        "pairs them episode by episode (exact sign test on the episodes where exactly one of the two completed).",
+        "",
     ]
+    if results.get("comparisons"):
+        md += ["## Paired comparison (task success)", "", comparisons_table(results["comparisons"]), ""]
     if results["skipped_episodes"]:
         md += [f"Skipped (the drawn initial tower fell in the world): {results['skipped_episodes']}", ""]
     md += ["## Calibration", "", "![calibration](calibration.png)", ""]
     if sweep_rows:
         md += ["## Success versus noise", "", "![success versus noise](success_vs_noise.png)", "",
-               "| " + sweep_axis + " (mm) | " + " | ".join(strategies) + " |",
-               "|---|" + "---|" * len(strategies)]
+               "Task success on episodes 0..N-1 of the same seed (N per point in the second column; a point at the "
+               "main run's sigma is the main run), 95% Wilson interval in brackets.", "",
+               "| " + sweep_axis + " (mm) | episodes | " + " | ".join(strategies) + " |",
+               "|---|---|" + "---|" * len(strategies)]
         for x, m in sweep_rows:
-            md.append(f"| {x * 1000:g} | " + " | ".join(f"{m[s]['task_success']:.2f}" for s in strategies) + " |")
+            md.append(f"| {x * 1000:g} | {m[strategies[0]]['episodes']} | " + " | ".join(
+                f"{m[s]['task_success']:.2f} [{m[s]['task_success_ci'][0]:.2f}, {m[s]['task_success_ci'][1]:.2f}]"
+                for s in strategies) + " |")
         md.append("")
     if pictures:
         md += ["## Example episodes", ""]
@@ -636,6 +751,4 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
             md += [f"Episode {e}, step {st['step']}: P(stands) = {st['p_stable']:.3f}, "
                    f"{st['rollouts']} rollouts, world: **{st['outcome']}**.", "", f"![{name}]({name})", ""]
     (out / "report.md").write_text("\n".join(md))
-    (out / "results.json").write_text(json.dumps({"results": strip_answers(results),
-                                                  "sweep": [strip_answers(r) for r in sweep]}, indent=1))
     return out / "report.md"

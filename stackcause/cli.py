@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--blocks", default="2..4", metavar="K..M", help="initial tower sizes (default 2..4)")
     p.add_argument("--place", type=int, default=2, metavar="N", help="blocks to place per episode (default 2)")
+    p.add_argument("--offset", type=float, default=0.006, metavar="METRES",
+                   help="initial towers: x, y offset per level uniform in +-METRES (default 0.006)")
+    p.add_argument("--margin", default=None, metavar="LO..HI",
+                   help="near-limit initial towers: offsets scaled so the static margin is uniform in LO..HI metres")
     p.add_argument("--sensor-sigma", type=float, default=0.002, metavar="METRES", help="default 0.002")
     p.add_argument("--actuation-sigma", type=float, default=0.003, metavar="METRES", help="default 0.003")
     p.add_argument("--model-backend", default=None, help="backend of the model's rollouts on the farm (default mujoco)")
@@ -398,6 +402,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """The sequential stacking task against a world backend; see coordinator/evaluation.py."""
     import dataclasses
+    import math
 
     from coordinator import evaluation as ev
 
@@ -406,7 +411,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         lo, _, hi = args.blocks.partition("..")
         blocks = (int(lo), int(hi or lo))
+        margin = None
+        if args.margin is not None:
+            m_lo, _, m_hi = args.margin.partition("..")
+            margin = (float(m_lo), float(m_hi or m_lo))
         cfg = ev.EvalConfig(
+            offset_m=args.offset, margin_m=margin,
             episodes=args.episodes, blocks=blocks, place=args.place, sensor_sigma_m=args.sensor_sigma,
             actuation_sigma_m=args.actuation_sigma, model_backend=args.model_backend or args.backend or "mujoco",
             world_backend=args.world_backend, strategies=tuple(args.strategy or ev.STRATEGIES), seed=args.seed,
@@ -423,6 +433,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if args.report is not None:
             axis = "sensor_sigma_m" if args.sweep_sensor else "actuation_sigma_m"
             for sigma in (args.sweep if args.sweep is not None else [0.001, 0.003, 0.006, 0.01]):
+                if math.isclose(sigma, getattr(cfg, axis)):
+                    sweep.append(results)  # the main run is this point (all its episodes)
+                    continue
                 point = dataclasses.replace(cfg, episodes=args.sweep_episodes or cfg.episodes, **{axis: sigma})
                 if log:
                     log(f"sweep: {axis} = {sigma:g}")

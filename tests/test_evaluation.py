@@ -15,10 +15,11 @@ import pytest
 
 from coordinator import evaluation as ev
 from coordinator.embedded import EmbeddedFarm
-from stackcause import statics
+from stackcause import statics, stats
 from stackcause.backends import create_backend
 from stackcause.cli import main
 from stackcause.client import Client
+from stackcause.tower import parse_tower
 
 SMALL = dict(episodes=2, blocks=(2, 3), place=2, grid=2, samples_per_candidate=10, seed=5)
 
@@ -61,6 +62,23 @@ def test_metrics_of_episode_records():
     assert m["seconds_per_decision"] == pytest.approx((1.0 + 2.0 + 0.5 * 3) / 5)
 
 
+def test_metrics_intervals_and_the_paired_sign_test():
+    episodes = [{"episode": e, "completed": e < 3, "steps": [step(0.9, e < 3)]} for e in range(5)]
+    m = ev.metrics(episodes)
+    assert m["task_success_ci"] == pytest.approx(list(stats.wilson_interval(3, 5)))
+    assert m["placement_success_ci"] == pytest.approx(list(stats.wilson_interval(3, 5)))
+    assert m["accuracy_ci"] == pytest.approx(list(stats.wilson_interval(3, 5)))  # P = 0.9 everywhere: 3 right
+    # Exact two-sided sign test: 5 wins, 0 losses -> 2 / 2^5; a tie split -> 1.
+    assert ev.sign_test_p(5, 0) == pytest.approx(0.0625)
+    assert ev.sign_test_p(1, 4) == pytest.approx(2 * 6 / 32)
+    assert ev.sign_test_p(3, 3) == 1.0 and ev.sign_test_p(0, 0) == 1.0
+    other = [{"episode": e, "completed": e in (0, 4), "steps": []} for e in range(5)]
+    c = ev.paired_comparison(episodes, other)  # only a: episodes 1, 2; only b: 4; both: 0; neither: 3
+    assert (c["wins"], c["losses"], c["ties"], c["episodes"]) == (2, 1, 2, 5)
+    assert c["p_value"] == pytest.approx(1.0)
+    assert set(ev.comparisons({"centroid": episodes, "centre": other, "com": other})) == {"centre", "com"}
+
+
 # --- pure episode parts --------------------------------------------------------------------
 
 
@@ -75,6 +93,29 @@ def test_episode_draws_depend_only_on_seed_and_index():
     np.testing.assert_array_equal(ev.actuation_draw(cfg, 1, 0), ev.actuation_draw(other, 1, 0))
     assert ev.observe(cfg, a.initial, 1, 0) == ev.observe(other, a.initial, 1, 0)
     assert ev.observe(cfg, a.initial, 1, 0) != ev.observe(cfg, a.initial, 1, 1)  # fresh noise per step
+
+
+def test_near_limit_towers_have_the_drawn_static_margin():
+    lo, hi = 0.002, 0.006
+    cfg = ev.EvalConfig(**{**SMALL, "blocks": (4, 6), "offset_m": 0.01, "margin_m": (lo, hi)})
+    plain = ev.EvalConfig(**{**SMALL, "blocks": (4, 6), "offset_m": 0.01})
+    margins = []
+    for e in range(4):
+        tower = ev.draw_episode(cfg, e).initial
+        assert tower == ev.draw_episode(cfg, e).initial  # deterministic
+        margin = statics.static_margin(tower)
+        assert lo - 1e-6 <= margin <= hi + 1e-6
+        margins.append(margin)
+        # Same blocks, sizes and offset directions as without margin_m, only the offsets scaled.
+        base = ev.draw_episode(plain, e).initial
+        assert tower.n_blocks == base.n_blocks
+        np.testing.assert_allclose(tower.sizes, base.sizes)
+        d, d0 = np.diff(tower.poses[:, :2], axis=0), np.diff(base.poses[:, :2], axis=0)
+        scale = np.linalg.norm(d) / np.linalg.norm(d0)
+        np.testing.assert_allclose(d, scale * d0, atol=1e-9)
+    assert len(set(np.round(margins, 6))) > 1  # the target is drawn per episode
+    with pytest.raises(ValueError, match="margin"):
+        ev.EvalConfig(margin_m=(0.004, 0.002))
 
 
 def test_com_margins_are_the_static_rule():
@@ -139,12 +180,17 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
 def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        code = main(["evaluate", "--episodes", "1", "--blocks", "2..2", "--place", "1", "--grid", "2",
+        code = main(["evaluate", "--episodes", "1", "--blocks", "2..2", "--margin", "0.008..0.008", "--offset", "0.01",
+                     "--place", "1", "--grid", "2",
                      "--samples-per-candidate", "10", "--strategy", "centre", "com", "--model-backend", "pybullet",
                      "--world-backend", "mujoco", "--workers", "1", "--json"])
     assert code == 0
     results = json.loads(out.getvalue())
     assert results["world_backend"] == "mujoco" and results["config"]["model_backend"] == "pybullet"
+    assert results["config"]["margin_m"] == [0.008, 0.008] and results["config"]["offset_m"] == 0.01
+    (drawn,) = results["episodes"]
+    assert statics.static_margin(parse_tower(drawn["tower"])) == pytest.approx(0.008, abs=1e-6)
+    assert results["comparisons"] == {}  # no centroid to pair against
     for s in ("centre", "com"):
         (ep,) = results["records"][s]
         (st,) = ep["steps"]
