@@ -257,21 +257,6 @@ def _frame_xy(g: CandidateGrid, uv: np.ndarray) -> np.ndarray:
     return g.centre[None, :] + uv[:, :1] * np.array([[c, s]]) + uv[:, 1:] * np.array([[-s, c]])
 
 
-def _inside_distance(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Signed distance of each point (m, 2) inside a convex CCW polygon (vectorised signed_distance_inside)."""
-    if len(poly) < 3:
-        return np.full(len(points), -np.inf)
-    best = np.full(len(points), np.inf)
-    for k in range(len(poly)):
-        a, b = poly[k], poly[(k + 1) % len(poly)]
-        edge = b - a
-        length = float(np.hypot(edge[0], edge[1]))
-        if length == 0:
-            continue
-        best = np.minimum(best, (edge[0] * (points[:, 1] - a[1]) - edge[1] * (points[:, 0] - a[0])) / length)
-    return best
-
-
 def com_margins(observed: Tower, block: Block, uv: np.ndarray) -> np.ndarray:
     """The static margin (smallest over interfaces) of the believed tower with the block at each (u, v).
 
@@ -305,7 +290,7 @@ def com_margins(observed: Tower, block: Block, uv: np.ndarray) -> np.ndarray:
         s = sup[i][0]
         region = corners[i] if s is None else geometry.polygon_clip(corners[i], corners[s])
         pts = (mass * com[None, :] + m * p) / (mass + m) if i in chain else np.broadcast_to(com, (len(uv), 2))
-        margin = np.minimum(margin, _inside_distance(np.ascontiguousarray(pts), region))
+        margin = np.minimum(margin, geometry.signed_distance_inside(np.ascontiguousarray(pts), region))
     q = geometry.apply_yaw(np.array(block.orientation_xyzw), np.array(g.frame_yaw))
     axes = geometry.footprint_axes(np.array(block.size_m), q)
     c, s_ = math.cos(g.frame_yaw), math.sin(g.frame_yaw)

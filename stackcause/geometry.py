@@ -212,18 +212,24 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
     return np.array(lower[:-1] + upper[:-1], dtype=float)
 
 
-def signed_distance_inside(point: np.ndarray, poly: np.ndarray) -> float:
-    """Distance from ``point`` to the boundary of a convex CCW polygon; negative outside."""
+def signed_distance_inside(point: np.ndarray, poly: np.ndarray) -> float | np.ndarray:
+    """Distance from ``point`` to the boundary of a convex CCW polygon; negative outside.
+
+    ``point`` is ``(2,)`` (returns a float) or ``(m, 2)`` (returns ``(m,)``). Outside
+    the polygon the magnitude is the distance to the nearest edge's supporting line.
+    """
+    pts = np.asarray(point, dtype=float)
+    flat = pts.reshape(-1, 2)
     if len(poly) < 3:
-        return -np.inf
-    best = np.inf
-    for k in range(len(poly)):
-        a, b = poly[k], poly[(k + 1) % len(poly)]
-        edge = b - a
-        length = float(np.hypot(edge[0], edge[1]))
-        if length == 0:
-            continue
-        # Signed distance to the supporting line of this edge; positive inside.
-        d = (edge[0] * (point[1] - a[1]) - edge[1] * (point[0] - a[0])) / length
-        best = min(best, d)
-    return float(best)
+        best = np.full(len(flat), -np.inf)
+    else:
+        best = np.full(len(flat), np.inf)
+        for k in range(len(poly)):
+            a, b = poly[k], poly[(k + 1) % len(poly)]
+            edge = b - a
+            length = float(np.hypot(edge[0], edge[1]))
+            if length == 0:
+                continue
+            # Signed distance to the supporting line of this edge; positive inside.
+            best = np.minimum(best, (edge[0] * (flat[:, 1] - a[1]) - edge[1] * (flat[:, 0] - a[0])) / length)
+    return float(best[0]) if pts.ndim == 1 else best
