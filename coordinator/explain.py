@@ -925,7 +925,10 @@ def _direction(mean_dev: list[float]) -> str:
 def _cause_text(cause: dict[str, Any], model: Model) -> str:
     var = cause["variable"]
     v = cause["value"]
-    where = _direction(v["mean"])
+    # A direction only when the deviations agree on one: a mean offset well below the mean
+    # magnitude means the samples scatter around the nominal (e.g. a shaky gripper).
+    consistent = np.hypot(*v["mean"][:2]) >= 0.5 * v["magnitude_m"]["mean"]
+    where = _direction(v["mean"]) if consistent else None
     size = f"{v['magnitude_m']['mean'] * 100:.1f} cm off"
     if var == "actuation":
         return f"the block was released {where or size} of the commanded pose" if where else \
