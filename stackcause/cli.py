@@ -215,14 +215,32 @@ class ProgressBar:
             sys.stderr.flush()
 
 
+@contextlib.contextmanager
+def _progress(label: str) -> Iterator[ProgressBar]:
+    bar = ProgressBar(label)
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+def _emit(answer: dict[str, Any], as_json: bool, text: str) -> None:
+    """One answer on stdout: a JSON line, or the human text and where its picture went."""
+    if as_json:
+        print(json.dumps(answer), flush=True)
+        return
+    print(text, flush=True)
+    if "plot" in answer:
+        print(f"  picture: {answer['plot']}", flush=True)
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     from .tower import load_tower
 
     towers = [(path, load_tower(path)) for path in args.towers]  # fail fast on a bad file
     with _client(args) as client:
         for k, (path, tower) in enumerate(towers):
-            bar = ProgressBar(str(path))
-            try:
+            with _progress(str(path)) as bar:
                 answer = client.stability(
                     tower,
                     samples=args.samples,
@@ -232,20 +250,13 @@ def cmd_predict(args: argparse.Namespace) -> int:
                     backend=args.backend,
                     progress=bar,
                 )
-            finally:
-                bar.close()
             answer = {"tower": str(path), **answer}
             if args.plot is not None:
                 from .pictures import stability_picture
 
                 target = args.plot if len(towers) == 1 else args.plot.with_name(f"{args.plot.stem}-{k + 1}{args.plot.suffix}")
                 answer["plot"] = str(stability_picture(tower, answer, target, title=f"{path.name}: P(stands) = {answer['p_stable']:.3f}"))
-            if args.json:
-                print(json.dumps(answer), flush=True)
-            else:
-                print(format_stability(answer), flush=True)
-                if "plot" in answer:
-                    print(f"  picture: {answer['plot']}")
+            _emit(answer, args.json, format_stability(answer))
     return 0
 
 
@@ -254,22 +265,14 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
     episode = load_episode(args.episode)  # fail fast on a bad file, before a farm starts
     with _client(args) as client:
-        bar = ProgressBar(str(args.episode))
-        try:
+        with _progress(str(args.episode)) as bar:
             answer = client.explain(episode, samples=args.samples, seed=args.seed, backend=args.backend, progress=bar)
-        finally:
-            bar.close()
     answer = {"episode_file": str(args.episode), **answer}
     if args.plot is not None:
         from .pictures import explanation_picture
 
         answer["plot"] = str(explanation_picture(episode, answer, args.plot))
-    if args.json:
-        print(json.dumps(answer), flush=True)
-    else:
-        print(format_explanation(answer), flush=True)
-        if "plot" in answer:
-            print(f"  picture: {answer['plot']}")
+    _emit(answer, args.json, format_explanation(answer))
     return 0
 
 
@@ -291,26 +294,18 @@ def cmd_place(args: argparse.Namespace) -> int:
     if args.impute is not None:
         options["impute"] = args.impute
     with _client(args) as client:
-        bar = ProgressBar(str(args.tower))
-        try:
+        with _progress(str(args.tower)) as bar:
             answer = client.placement(
                 tower, block, grid=args.grid, threshold=args.threshold, samples_per_candidate=args.samples_per_candidate,
                 sensor_sigma_m=args.sensor_sigma, actuation_sigma_m=args.actuation_sigma, strategy=args.strategy,
                 seed=args.seed, exhaustive=args.exhaustive, backend=args.backend, progress=bar, **options,
             )
-        finally:
-            bar.close()
     answer = {"tower": str(args.tower), **answer}
     if args.plot is not None:
         from .pictures import placement_picture
 
         answer["plot"] = str(placement_picture(tower, answer, args.plot, title=args.tower.name))
-    if args.json:
-        print(json.dumps(answer), flush=True)
-    else:
-        print(format_placement(answer), flush=True)
-        if "plot" in answer:
-            print(f"  picture: {answer['plot']}")
+    _emit(answer, args.json, format_placement(answer))
     return 0
 
 
@@ -339,8 +334,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
           f"actuation noise {actuation * 1000:g} mm, seed {args.seed}\n", flush=True)
     with _client(args) as client:
         # 1. Will it stand? P(Y | z0, do(A = NULL)).
-        answer = client.stability(tower, samples=args.samples, seed=args.seed, sensor_sigma_m=sensor,
-                                  backend=args.backend, progress=ProgressBar("stability"))
+        with _progress("stability") as bar:
+            answer = client.stability(tower, samples=args.samples, seed=args.seed, sensor_sigma_m=sensor,
+                                      backend=args.backend, progress=bar)
         answer = {"tower": f"examples/{DEMO_TOWER}", **answer}
         print("1. Will the tower stand?")
         print(format_stability(answer))
@@ -348,9 +344,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"  picture: {stability_picture(tower, answer, out / '1-stability.png', title=title)}\n", flush=True)
 
         # 2. Where should the next block go? Threshold-centroid over a grid on the top face.
-        placement = client.placement(tower, block, grid=9, samples_per_candidate=60, threshold=0.9,
-                                     sensor_sigma_m=sensor, actuation_sigma_m=actuation, seed=args.seed,
-                                     backend=args.backend, progress=ProgressBar("placement"))
+        with _progress("placement") as bar:
+            placement = client.placement(tower, block, grid=9, samples_per_candidate=60, threshold=0.9,
+                                         sensor_sigma_m=sensor, actuation_sigma_m=actuation, seed=args.seed,
+                                         backend=args.backend, progress=bar)
         placement = {"tower": f"examples/{DEMO_TOWER}", **placement}
         print("2. Where should the next block go?")
         print(format_placement(placement))
@@ -388,8 +385,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                               "yaw": chosen["yaw"], "sigma_m": 0.0005}},
             }
             (out / "3-episode.json").write_text(json.dumps(episode, indent=1))
-            explanation = client.explain(episode, samples=300, seed=args.seed, grid=3, backend=args.backend,
-                                         progress=ProgressBar("explain"))
+            with _progress("explain") as bar:
+                explanation = client.explain(episode, samples=300, seed=args.seed, grid=3, backend=args.backend,
+                                             progress=bar)
             print(f"3. A shaky gripper (actuation sd {shaky * 100:.1f} cm) released the block {slip * 100:.1f} cm right "
                   "of the command and the tower fell. Why?")
             print(format_explanation(explanation))
