@@ -1,4 +1,4 @@
-"""The ``stackcause`` command line.
+"""stackcause: stability, next-best placement and counterfactual explanations for block towers.
 
 Query commands (``predict``; ``place`` and ``explain`` later) talk to a
 coordinator over Zenoh: the one at ``--connect`` if given, otherwise an
@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="heatmap of P(stable) over the grid beside the tower with the block at the chosen pose")
     p.set_defaults(func=cmd_place)
 
-    p = sub.add_parser("demo", help="the tour: predictions and pictures on the embedded farm")
+    p = sub.add_parser("demo", help="the tour on one tower: stability, placement heatmap, a failed placement explained")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for the pictures (default out/demo)")
     p.add_argument("--samples", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
