@@ -111,3 +111,30 @@ def test_the_engines_agree_with_each_other_and_with_statics_on_generated_towers(
     statics = [static_margin(t) > 0 for t in towers]
     assert 0 < sum(statics) < len(statics)
     assert verdicts["mujoco"] == verdicts["pybullet"] == statics
+
+
+def test_block_fell_marks_the_falling_top_blocks_not_the_bottom(backend):
+    tower = column([0.0, 0.0, 0.65 * CUBE, 0.65 * CUBE])  # blocks 2 and 3 overhang block 1 together
+    out = backend.simulate(tower.scene, tower.poses[None], SETTINGS)
+    assert out.fell[0]
+    assert not out.block_fell[0, 0]
+    assert out.block_fell[0, 2] and out.block_fell[0, 3]
+
+
+def test_offset_top_cube_is_called_at_its_first_crossing(backend):
+    tower = column([0.0, 0.0, 0.55 * CUBE])
+    out = backend.simulate(tower.scene, tower.poses[None], SETTINGS)
+    assert out.block_fell[0].tolist() == [False, False, True]
+    assert out.max_displacement_m[0] > SETTINGS.fall_displacement_m
+    assert out.sim_time_s[0] < SETTINGS.settle_time_s
+
+
+def test_final_poses_only_when_requested(backend):
+    tower = aligned(3)
+    poses = tower.poses[None]
+    assert backend.simulate(tower.scene, poses, SETTINGS).final_poses is None
+    out = backend.simulate(tower.scene, poses, SimSettings(record_final_poses=True))
+    assert out.final_poses.shape == (1, 3, 7)
+    atol = {"mujoco": 1e-4, "pybullet": 1e-3}[backend.name]  # how still each engine holds a resting column
+    np.testing.assert_allclose(out.final_poses[0, :, :3], poses[0, :, :3], atol=atol)
+    np.testing.assert_allclose(np.abs(out.final_poses[0, :, 6]), 1.0, atol=atol / 100 if backend.name == "mujoco" else 1e-4)

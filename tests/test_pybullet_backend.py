@@ -256,41 +256,6 @@ def test_aligned_ten_cube_column_stands(backend):
     assert SimSettings().settle_time_s <= out.sim_time_s[0] < SimSettings().horizon_s
 
 
-@pytest.mark.parametrize("offset_widths, falls", [(0.55, True), (0.45, False)])
-def test_offset_top_cube(backend, offset_widths, falls):
-    scene = cube_scene(3)
-    xy = np.zeros((3, 2))
-    xy[2, 0] = offset_widths * CUBE
-    out = backend.simulate(scene, column(scene, xy)[None], SimSettings())
-    assert bool(out.fell[0]) is falls
-    if falls:
-        assert out.block_fell[0].tolist() == [False, False, True]
-        assert out.max_displacement_m[0] > SimSettings().fall_displacement_m
-        assert out.sim_time_s[0] < SimSettings().settle_time_s  # called at the first crossing
-    else:
-        assert not out.block_fell[0].any()
-
-
-def test_block_fell_marks_the_falling_top_blocks_not_the_bottom(backend):
-    scene = cube_scene(4)
-    xy = np.zeros((4, 2))
-    xy[2:, 0] = 0.65 * CUBE  # blocks 2 and 3 overhang block 1 together
-    out = backend.simulate(scene, column(scene, xy)[None], SimSettings())
-    assert out.fell[0]
-    assert not out.block_fell[0, 0]
-    assert out.block_fell[0, 2] and out.block_fell[0, 3]
-
-
-def test_final_poses_only_when_requested(backend):
-    scene = cube_scene(3)
-    poses = column(scene)[None]
-    assert backend.simulate(scene, poses, SimSettings()).final_poses is None
-    out = backend.simulate(scene, poses, SimSettings(record_final_poses=True))
-    assert out.final_poses.shape == (1, 3, 7)
-    np.testing.assert_allclose(out.final_poses[0, :, :3], poses[0, :, :3], atol=1e-3)
-    np.testing.assert_allclose(np.abs(out.final_poses[0, :, 6]), 1.0, atol=1e-4)
-
-
 def _staircase(scene: Scene, direction: np.ndarray, target_m: float) -> np.ndarray:
     """xy offsets along ``direction`` (per interface) scaled to a COM margin of ``target_m``."""
 
