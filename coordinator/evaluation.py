@@ -83,6 +83,7 @@ class EvalConfig:
     # near-limit initial towers: the drawn offsets are scaled so that the tower's static margin
     # (:func:`stackcause.statics.static_margin`) is uniform in lo..hi metres; None: offsets as drawn
     margin_m: tuple[float, float] | None = None
+    given_standing: bool = True  # the model's belief is conditioned on the observed tower standing
 
     def __post_init__(self) -> None:
         if self.margin_m is not None:
@@ -465,7 +466,7 @@ def decide(cfg: EvalConfig, model: Model, strategy: str, observed: Tower, block:
     common = dict(
         threshold=cfg.threshold, samples_per_candidate=cfg.samples_per_candidate,
         sensor_sigma_m=cfg.sensor_sigma_m, actuation_sigma_m=cfg.actuation_sigma_m,
-        seed=query_seed(cfg, e, t), backend=cfg.model_backend,
+        seed=query_seed(cfg, e, t), backend=cfg.model_backend, given_standing=cfg.given_standing,
     )
     block_dict = {k: v for k, v in block.to_dict().items() if k != "position" and k != "orientation"}
     if strategy in GRID_STRATEGIES:
@@ -510,6 +511,7 @@ def run_episode(cfg: EvalConfig, model: Model, world: World, strategy: str, epis
             "rollouts": int(answer.get("rollouts_simulated", answer["rollouts"])),  # simulated by the model
             "decision_s": decision_s,
             "model_backend": answer.get("backend"),
+            "given_standing": answer.get("given_standing"),
             "world_backend": world.name,
             "outcome": "stood" if stood else ("missed" if not on_tower else "fell"),
             "stood": stood,

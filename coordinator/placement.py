@@ -60,6 +60,7 @@ from stackcause.noise import ACTUATION_STREAM, ActuationNoise, SensorNoise, samp
 from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_block
 
+from .evidence import GivenStanding, StandingEvidence
 from .plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
 from .requests import (
     MAX_SEED,
@@ -103,13 +104,14 @@ class PlacementRequest:
     backend: str | None = None
     settings: SimSettings = field(default_factory=SimSettings)
     candidates: tuple[tuple[float, float], ...] | None = None  # explicit (u, v) in the support frame, instead of the grid
+    given_standing: bool = True  # condition the belief on the observed tower standing (coordinator/evidence.py)
 
 
 MAX_CANDIDATES = 256
 
 PLACEMENT_FIELDS = {
     "v", "tower", "block", "support", "grid", "candidates", "yaws", "threshold", "samples_per_candidate", "strategy",
-    "exhaustive", "impute", "alpha", "seed", "sensor_noise", "actuation_noise", "backend", "settings",
+    "exhaustive", "impute", "alpha", "seed", "sensor_noise", "actuation_noise", "backend", "settings", "given_standing",
 }
 
 
@@ -157,6 +159,9 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
     if len(set(yaws)) != len(yaws):
         raise InvalidInput("candidate yaws must be distinct", field="yaws")
     candidates = _candidates_field(data)
+    given_standing = data.get("given_standing", True)
+    if not isinstance(given_standing, bool):
+        raise InvalidInput("must be a boolean", field="given_standing")
     request = PlacementRequest(
         tower=tower,
         block=block,
@@ -178,6 +183,7 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
         backend=backend_field(data),
         settings=settings_field(data),
         candidates=candidates,
+        given_standing=given_standing,
     )
     CandidateGrid.build(request)  # the footprint check: fail at validation, not in the plan
     return request
@@ -460,21 +466,27 @@ class PlacementPlan:
 
     kind = "placement"
 
-    def __init__(self, request: PlacementRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, lookahead: int = 0):
+    def __init__(self, request: PlacementRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, lookahead: int = 0,
+                 state_indices: np.ndarray | None = None):
+        """``state_indices``: the belief's sample indices to use as samples 0, 1, ... (the standing ones, from
+        :class:`coordinator.evidence.StandingEvidence`); the cap is then their number. None: 0 .. cap - 1."""
         self.request = request
         self.backend = request.backend
         self.job_rollouts = max(1, int(job_rollouts))
         self.lookahead = max(0, int(lookahead))
         self.grid = CandidateGrid.build(request)
-        self.cap = request.samples_per_candidate
+        self.cap = request.samples_per_candidate if state_indices is None else len(state_indices)
+        if self.cap < 1:
+            raise ValueError("a placement plan needs at least one sample")
         self.looks = looks_for(self.cap, request.exhaustive)
         tower = request.tower
         self.scene = Scene(tower.scene.bodies + (BlockBody(request.block.name, request.block.size_m,
                                                            request.block.mass_kg, request.block.friction),))
         self.sizes = np.vstack([tower.sizes, np.array(request.block.size_m)[None, :]])
         idx = np.arange(self.cap)
+        states = idx if state_indices is None else np.asarray(state_indices, dtype=np.int64)
         # The exogenous draws, shared by every candidate (common random numbers).
-        self._true_states = sample_true_states(tower.poses, tower.sizes, request.sensor_noise, request.seed, idx)
+        self._true_states = sample_true_states(tower.poses, tower.sizes, request.sensor_noise, request.seed, states)
         self._actuation = request.actuation_noise.draw(request.seed, ACTUATION_STREAM, idx, 1)[:, 0, :]
         q = self._true_states[..., 3:7]
         self._tower_tops = self._true_states[..., 2] + geometry.half_height(tower.sizes[None], q)
@@ -992,6 +1004,20 @@ class PlacementPlan:
         return out
 
 
+def make_placement_plan(request: PlacementRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS,
+                        lookahead: int = 0) -> "PlacementPlan | GivenStanding":
+    """The placement query's plan: conditioned on the observed tower standing unless the request says not."""
+    if not request.given_standing:
+        return PlacementPlan(request, job_rollouts=job_rollouts, lookahead=lookahead)
+    evidence = StandingEvidence(request.tower, request.sensor_noise, request.seed, request.settings,
+                                wanted=request.samples_per_candidate, job_rollouts=job_rollouts)
+
+    def build(accepted: np.ndarray | None) -> PlacementPlan:
+        return PlacementPlan(request, job_rollouts=job_rollouts, lookahead=lookahead, state_indices=accepted)
+
+    return GivenStanding(evidence, build, kind=PlacementPlan.kind, backend=request.backend)
+
+
 def format_placement(answer: dict[str, Any]) -> str:
     """The answer as a few lines for a terminal."""
     ch = answer["chosen"]
@@ -1012,6 +1038,10 @@ def format_placement(answer: dict[str, Any]) -> str:
             f"  best candidate: x = {ch['x'] * 100:+.2f} cm, y = {ch['y'] * 100:+.2f} cm, yaw = {ch['yaw']:+.3f} rad ({where})"
         )
     lines.append(f"  P(stands) = {ch['p_stable']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]  ({ch['samples']} samples)")
+    given = answer.get("given_standing")
+    if given:
+        lines.append(f"  given the observed tower stands: {given['stood']} of {given['draws']} belief samples stood "
+                     f"(P = {given['p_tower_stands']:.3f})" + ("" if given["applied"] else ", NOT applied"))
     if "note" in answer:
         lines.append(f"  note: {answer['note']}")
     n_cand = len(grid["candidates"])

@@ -19,9 +19,9 @@ def explain_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
 
 
 def placement_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
-    from .placement import PlacementPlan, parse_placement
+    from .placement import make_placement_plan, parse_placement
 
-    return PlacementPlan(parse_placement(request, limits), job_rollouts=job_rollouts)
+    return make_placement_plan(parse_placement(request, limits), job_rollouts=job_rollouts)
 
 
 PLANNERS: dict[str, Callable[[Any, Limits, int], QueryPlan]] = {

@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--impute", choices=("convex", "none"), default=None,
                    help="adaptive mode: infer outcomes from per-sample convexity of the stable set (convex, the "
                         "default) or simulate every outcome used (none)")
+    p.add_argument("--no-given-standing", dest="given_standing", action="store_false",
+                   help="do not condition the belief on the observed tower standing (default: condition, "
+                        "docs/placement.md)")
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
@@ -119,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=int, default=5, help="placement grid N x N (default 5)")
     p.add_argument("--samples-per-candidate", type=int, default=40, metavar="N", help="per-candidate cap (default 40)")
     p.add_argument("--threshold", type=float, default=0.9)
+    p.add_argument("--no-given-standing", dest="given_standing", action="store_false",
+                   help="the model's belief ignores that the observed tower stands (default: conditioned on it)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the results (metrics and per-step records) as JSON")
     p.add_argument("--report", type=Path, default=None, metavar="DIR", help="write DIR/report.md with plots")
@@ -293,6 +298,8 @@ def cmd_place(args: argparse.Namespace) -> int:
         options["yaws"] = args.yaws
     if args.impute is not None:
         options["impute"] = args.impute
+    if not args.given_standing:
+        options["given_standing"] = False
     with _client(args) as client:
         with _progress(str(args.tower)) as bar:
             answer = client.placement(
@@ -419,6 +426,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             actuation_sigma_m=args.actuation_sigma, model_backend=args.model_backend or args.backend or "mujoco",
             world_backend=args.world_backend, strategies=tuple(args.strategy or ev.STRATEGIES), seed=args.seed,
             grid=args.grid, samples_per_candidate=args.samples_per_candidate, threshold=args.threshold,
+            given_standing=args.given_standing,
         )
     except ValueError as exc:
         raise StackcauseError(f"evaluate: {exc}", field="evaluate") from None

@@ -169,7 +169,11 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
                 assert st["actuation"] == [float(v) for v in ev.actuation_draw(cfg, e, st["step"])]
     m = results["metrics"]
     assert set(m) == set(cfg.strategies)
-    assert m["centre"]["rollouts_per_decision"] == cfg.samples_per_candidate
+    # The baselines' one candidate to the cap, plus the belief samples that conditioning on the observed
+    # tower standing rolled out.
+    centre_steps = [st for ep in records["centre"] for st in ep["steps"]]
+    assert all(st["rollouts"] == cfg.samples_per_candidate + st["given_standing"]["draws"] for st in centre_steps)
+    assert m["centre"]["rollouts_per_decision"] == np.mean([st["rollouts"] for st in centre_steps])
     report = ev.write_report(results, tmp_path / "report", sweep=[results], examples=1)
     text = report.read_text()
     assert "| centroid |" in text and "calibration.png" in text and "success_vs_noise.png" in text
@@ -195,5 +199,6 @@ def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
         (ep,) = results["records"][s]
         (st,) = ep["steps"]
         assert st["world_backend"] == "mujoco" and st["model_backend"] == "pybullet"
-        assert st["rollouts"] == 10
+        assert st["given_standing"]["draws"] == 13 and st["given_standing"]["p_tower_stands"] == 1.0  # 8 mm margin
+        assert st["rollouts"] == 10 + 13  # the candidate to the cap, and one round of belief samples
     assert results["records"]["centre"][0]["steps"][0]["commanded"]["u"] == pytest.approx(0.0)
