@@ -62,6 +62,9 @@ SENSOR_STREAM = "evaluation/sensor"
 ACTUATION_STREAM = "evaluation/actuation"
 RANDOM_STREAM = "evaluation/random"
 QUERY_STREAM = "evaluation/query"
+PREDICT_TOWER_STREAM = "evaluation/predict-tower"
+PREDICT_SENSOR_STREAM = "evaluation/predict-sensor"
+PREDICT_QUERY_STREAM = "evaluation/predict-query"
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,12 @@ class EvalConfig:
     # (:func:`stackcause.statics.static_margin`) is uniform in lo..hi metres; None: offsets as drawn
     margin_m: tuple[float, float] | None = None
     given_standing: bool = True  # the model's belief is conditioned on the observed tower standing
+    # Stability prediction (the paper's accuracy figure): towers of ``blocks`` whose static margin is uniform in
+    # predict_margin_m (below zero: they topple), observed with the sensor noise; the model's
+    # P(stands | z0, do(NULL)) from ``predict_samples`` rollouts against what the world does.
+    predict_towers: int = 0
+    predict_margin_m: tuple[float, float] = (-0.006, 0.006)
+    predict_samples: int = 100
 
     def __post_init__(self) -> None:
         if self.margin_m is not None:
@@ -91,6 +100,12 @@ class EvalConfig:
             if not (0 < m_lo <= m_hi < FOOTPRINT_M / 2):
                 raise ValueError(f"margin must be LO..HI metres with 0 < LO <= HI < {FOOTPRINT_M / 2:g}, "
                                  f"got {m_lo:g}..{m_hi:g}")
+        p_lo, p_hi = self.predict_margin_m
+        if not (-FOOTPRINT_M / 2 < p_lo <= p_hi < FOOTPRINT_M / 2):
+            raise ValueError(f"prediction margin must be LO..HI metres with {-FOOTPRINT_M / 2:g} < LO <= HI < "
+                             f"{FOOTPRINT_M / 2:g}, got {p_lo:g}..{p_hi:g}")
+        if self.predict_towers < 0 or self.predict_samples < 1:
+            raise ValueError("predict_towers must be at least 0 and predict_samples at least 1")
         lo, hi = self.blocks
         if not (1 <= lo <= hi):
             raise ValueError(f"blocks must be K..M with 1 <= K <= M, got {lo}..{hi}")
@@ -105,6 +120,7 @@ class EvalConfig:
         d["blocks"] = list(self.blocks)
         d["strategies"] = list(self.strategies)
         d["margin_m"] = list(self.margin_m) if self.margin_m is not None else None
+        d["predict_margin_m"] = list(self.predict_margin_m)
         return d
 
 
@@ -135,8 +151,25 @@ def draw_episode(cfg: EvalConfig, e: int) -> Episode:
     offsets are scaled by one factor s >= 0 (found by bisection) so that the tower's static margin is the
     target (towers of one block keep their margin, the half footprint).
     """
+    initial = draw_tower(cfg, TOWER_STREAM, e, cfg.margin_m)
+    w = _u(cfg, BLOCKS_STREAM, e, 2 * cfg.place)
+    to_place = tuple(
+        Block(**{"name": f"p{t}", "size_m": (FOOTPRINT_M, FOOTPRINT_M, 0.045 + 0.01 * w[2 * t]),
+                 "mass_kg": _cube("x", 0.045 + 0.01 * w[2 * t], 0.8 + 0.4 * w[2 * t + 1])["mass"],
+                 "position_m": (0.0, 0.0, 0.0)})
+        for t in range(cfg.place)
+    )
+    return Episode(e, initial, to_place)
+
+
+def draw_tower(cfg: EvalConfig, stream: str, index: int, margin_m: tuple[float, float] | None) -> Tower:
+    """A tower of ``cfg.blocks`` blocks from ``stream`` at ``index``; see :func:`draw_episode`.
+
+    ``margin_m`` may reach below zero (the prediction towers): a negative target margin makes a tower whose
+    combined centre of mass is past an edge, one that topples.
+    """
     lo, hi = cfg.blocks
-    u = _u(cfg, TOWER_STREAM, e, 2 + 5 * hi)  # u[1 + 5 * hi]: the target margin
+    u = _u(cfg, stream, index, 2 + 5 * hi)  # u[1 + 5 * hi]: the target margin
     n = lo + min(hi - lo, int(u[0] * (hi - lo + 1)))
     specs, steps = [], np.zeros((n, 2))
     for k in range(n):
@@ -157,29 +190,27 @@ def draw_episode(cfg: EvalConfig, e: int) -> Episode:
             b["position"] = [float(v) for v in p[:3]]
         return parse_tower({"blocks": blocks})
 
-    initial = build(1.0)
-    if cfg.margin_m is not None and n > 1 and np.any(steps):
-        target = cfg.margin_m[0] + u[1 + 5 * hi] * (cfg.margin_m[1] - cfg.margin_m[0])
-        initial = build(_scale_to_margin(build, target))
-    w = _u(cfg, BLOCKS_STREAM, e, 2 * cfg.place)
-    to_place = tuple(
-        Block(**{"name": f"p{t}", "size_m": (FOOTPRINT_M, FOOTPRINT_M, 0.045 + 0.01 * w[2 * t]),
-                 "mass_kg": _cube("x", 0.045 + 0.01 * w[2 * t], 0.8 + 0.4 * w[2 * t + 1])["mass"],
-                 "position_m": (0.0, 0.0, 0.0)})
-        for t in range(cfg.place)
-    )
-    return Episode(e, initial, to_place)
+    if margin_m is not None and n > 1 and np.any(steps):
+        target = margin_m[0] + u[1 + 5 * hi] * (margin_m[1] - margin_m[0])
+        return build(_scale_to_margin(build, target))
+    return build(1.0)
 
 
 def _scale_to_margin(build: Callable[[float], Tower], target: float, iterations: int = 40) -> float:
     """The offset scale s at which the built tower's static margin crosses ``target`` (bisection).
 
-    The margin is continuous in s, target-or-more at s = 0 (a straight column) and eventually negative, so
+    The margin is continuous in s while every block rests on the one below, target-or-more at s = 0 (a
+    straight column) and eventually negative (a block that misses the one below counts as -inf), so
     the bracket [0, S] (S doubled until the margin is below target) holds a crossing; the lower end is kept,
     so the returned tower's margin is at least the target up to the bisection's resolution.
     """
     def margin(s: float) -> float:
-        m = statics.static_margin(build(s))
+        tower = build(s)
+        half = geometry.half_height(tower.sizes, tower.poses[:, 3:7])
+        bottoms, tops = tower.poses[:, 2] - half, tower.poses[:, 2] + half
+        if np.any(np.abs(bottoms[1:] - tops[:-1]) > 1e-9):
+            return -np.inf  # offsets so large a block missed the one below: past every limit
+        m = statics.static_margin(tower)
         return -np.inf if m is None else float(m)
 
     lo, hi = 0.0, 1.0
@@ -199,13 +230,13 @@ def yaw_of(q: np.ndarray) -> np.ndarray:
     return np.arctan2(r[..., 1, 0], r[..., 0, 0])
 
 
-def observe(cfg: EvalConfig, true_tower: Tower, e: int, t: int) -> Tower:
+def observe(cfg: EvalConfig, true_tower: Tower, e: int, t: int, stream: str = SENSOR_STREAM) -> Tower:
     """The robot's observation z = true + Ws in x, y (yaw observed exactly), blocks laid flat and settled.
 
     The draw is keyed by (seed, episode, step), so every strategy sees the same sensor noise.
     """
     n = true_tower.n_blocks
-    ws = SensorNoise.isotropic(cfg.sensor_sigma_m).draw(cfg.seed, SENSOR_STREAM, np.array([e * STEP_STRIDE + t]), n)[0]
+    ws = SensorNoise.isotropic(cfg.sensor_sigma_m).draw(cfg.seed, stream, np.array([e * STEP_STRIDE + t]), n)[0]
     poses = true_tower.poses.copy()
     yaw = yaw_of(poses[:, 3:7])
     poses[:, 0:2] += ws[:, 0:2]
@@ -400,6 +431,34 @@ def metrics(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def prediction_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stability prediction: the model's P(stands) and the static rule on the observation against the world."""
+    p = [r["p_stable"] for r in records]
+    y = [r["stood"] for r in records]
+    rule = [1.0 if r["static_rule_stands"] else 0.0 for r in records]
+    model_right = [(pi >= 0.5) == bool(yi) for pi, yi in zip(p, y)]
+    rule_right = [(ri >= 0.5) == bool(yi) for ri, yi in zip(rule, y)]
+    wins = sum(a and not b for a, b in zip(model_right, rule_right))
+    losses = sum(b and not a for a, b in zip(model_right, rule_right))
+    rollouts = [r["rollouts"] for r in records]
+    return {
+        "towers": len(records),
+        "stood": int(sum(map(bool, y))),
+        "accuracy": accuracy(p, y),
+        "accuracy_ci": list(stats.wilson_interval(int(sum(model_right)), len(y))),
+        "brier": brier_score(p, y),
+        "mean_p": float(np.mean(p)) if p else float("nan"),
+        "calibration": calibration(p, y),
+        "static_rule_accuracy": accuracy(rule, y),
+        "static_rule_accuracy_ci": list(stats.wilson_interval(int(sum(rule_right)), len(y))),
+        "static_rule_brier": brier_score(rule, y),
+        "model_vs_static_rule": {"only_model_right": wins, "only_rule_right": losses,
+                                 "p_value": sign_test_p(wins, losses)},
+        "rollouts_per_prediction": float(np.mean(rollouts)) if rollouts else float("nan"),
+        "seconds_per_prediction": float(np.mean([r["decision_s"] for r in records])) if records else float("nan"),
+    }
+
+
 def sign_test_p(wins: int, losses: int) -> float:
     """Exact two-sided sign test (McNemar's exact test) of wins against losses, ties dropped."""
     n = wins + losses
@@ -433,6 +492,8 @@ def comparisons(records: dict[str, Sequence[dict[str, Any]]], reference: str = "
 
 class Model(Protocol):
     def placement(self, tower: Any, block: Any, **kw: Any) -> dict[str, Any]: ...
+
+    def stability(self, tower: Any, **kw: Any) -> dict[str, Any]: ...
 
 
 @dataclass
@@ -529,10 +590,42 @@ def run_episode(cfg: EvalConfig, model: Model, world: World, strategy: str, epis
             "completed": completed, "placed": sum(s["stood"] for s in steps), "steps": steps}
 
 
+def run_predictions(cfg: EvalConfig, model: Model, world: World,
+                    log: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+    """Stability prediction on ``cfg.predict_towers`` drawn towers: model P(stands | z0) against the world."""
+    out = []
+    for i in range(cfg.predict_towers):
+        tower = draw_tower(cfg, PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)
+        fell, _, disp = world.run(tower, tower.poses)
+        observed = observe(cfg, tower, i, 0, stream=PREDICT_SENSOR_STREAM)
+        began = time.monotonic()
+        answer = model.stability(observed, samples=cfg.predict_samples, sensor_sigma_m=cfg.sensor_sigma_m,
+                                 seed=int(_u(cfg, PREDICT_QUERY_STREAM, i, 1)[0] * (MAX_SEED - 1)),
+                                 backend=cfg.model_backend)
+        observed_margin = statics.static_margin(observed)
+        out.append({
+            "tower": i,
+            "blocks": tower.n_blocks,
+            "static_margin_m": statics.static_margin(tower),
+            "observed_static_margin_m": observed_margin,
+            "static_rule_stands": observed_margin is not None and observed_margin > 0,
+            "p_stable": float(answer["p_stable"]),
+            "ci": [float(v) for v in answer["ci"]],
+            "rollouts": int(answer["rollouts"]),
+            "decision_s": time.monotonic() - began,
+            "stood": not fell,
+            "max_displacement_m": disp,
+        })
+        if log and (i + 1) % 10 == 0:
+            log(f"prediction: {i + 1}/{cfg.predict_towers} towers")
+    return out
+
+
 def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int = 0,
                    log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every strategy on the same episodes. ``examples``: keep full answers of the first episodes."""
     started = time.monotonic()
+    predictions = run_predictions(cfg, model, world, log=log)
     records: dict[str, list[dict[str, Any]]] = {s: [] for s in cfg.strategies}
     skipped = []
     initial = []
@@ -560,6 +653,8 @@ def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int
         "metrics": {s: metrics(records[s]) for s in cfg.strategies},
         "comparisons": comparisons(records),
         "records": records,
+        "predictions": predictions,
+        "prediction_metrics": prediction_metrics(predictions) if predictions else None,
         "elapsed_s": time.monotonic() - started,
     }
 
@@ -586,10 +681,38 @@ def format_results(results: dict[str, Any]) -> str:
         f"{cfg['samples_per_candidate']}, threshold {cfg['threshold']:g}, seed {cfg['seed']}",
         metrics_table(results["metrics"]),
         *([comparisons_table(results["comparisons"])] if results.get("comparisons") else []),
+        *([prediction_line(results)] if results.get("prediction_metrics") else []),
         f"{results['world_rollouts']} world rollouts; {results['elapsed_s']:.1f} s"
         + (f"; skipped episodes (initial tower fell in the world): {results['skipped_episodes']}" if results["skipped_episodes"] else ""),
     ]
     return "\n".join(lines)
+
+
+def prediction_line(results: dict[str, Any]) -> str:
+    m, cfg = results["prediction_metrics"], results["config"]
+    lo, hi = m["accuracy_ci"]
+    rlo, rhi = m["static_rule_accuracy_ci"]
+    return (f"stability prediction on {m['towers']} towers (static margin {cfg['predict_margin_m'][0] * 1000:g}.."
+            f"{cfg['predict_margin_m'][1] * 1000:g} mm, {m['stood']} stood in the world): model accuracy "
+            f"{m['accuracy']:.2f} [{lo:.2f}, {hi:.2f}], Brier {m['brier']:.3f}; static rule on the observation "
+            f"{m['static_rule_accuracy']:.2f} [{rlo:.2f}, {rhi:.2f}], Brier {m['static_rule_brier']:.3f}")
+
+
+def prediction_table(m: dict[str, Any]) -> str:
+    lo, hi = m["accuracy_ci"]
+    rlo, rhi = m["static_rule_accuracy_ci"]
+    vs = m["model_vs_static_rule"]
+    return "\n".join([
+        "| predictor | towers (stood) | accuracy [95% CI] | Brier | rollouts/prediction | s/prediction |",
+        "|---|---|---|---|---|---|",
+        f"| model P(stands \\| z0, do(NULL)) >= 0.5 | {m['towers']} ({m['stood']}) | {m['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] | "
+        f"{m['brier']:.3f} | {m['rollouts_per_prediction']:.0f} | {m['seconds_per_prediction']:.2f} |",
+        f"| static rule on the observation | {m['towers']} ({m['stood']}) | {m['static_rule_accuracy']:.2f} "
+        f"[{rlo:.2f}, {rhi:.2f}] | {m['static_rule_brier']:.3f} | 0 | 0 |",
+        "",
+        f"Paired: only the model right on {vs['only_model_right']} towers, only the static rule on "
+        f"{vs['only_rule_right']} (exact sign test p = {vs['p_value']:.3g}).",
+    ])
 
 
 def metrics_table(m: dict[str, dict[str, Any]]) -> str:
@@ -653,6 +776,38 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
     fig.tight_layout()
     fig.savefig(out / "calibration.png", dpi=110)
     plt.close(fig)
+
+    pm = results.get("prediction_metrics")
+    if pm:
+        fig, ax = plt.subplots(figsize=(5.5, 5))
+        ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1, label="perfect calibration")
+        bins = [b for b in pm["calibration"] if b["count"]]
+        ax.plot([b["mean_p"] for b in bins], [b["stood_rate"] for b in bins], marker="o", label="model")
+        for b in bins:
+            ax.annotate(str(b["count"]), (b["mean_p"], b["stood_rate"]), fontsize=6, xytext=(3, -8),
+                        textcoords="offset points")
+        ax.set_xlim(-0.02, 1.02)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("predicted P(tower stands) (bin mean)")
+        ax.set_ylabel("observed frequency of standing")
+        ax.set_title(f"stability prediction, {CALIBRATION_BINS} bins (numbers: towers)", fontsize=10)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "prediction_calibration.png", dpi=110)
+        plt.close(fig)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        preds = results["predictions"]
+        xs = np.array([r["static_margin_m"] * 1000 for r in preds])
+        ax.scatter(xs, [r["p_stable"] for r in preds], c=["tab:green" if r["stood"] else "tab:red" for r in preds],
+                   s=14)
+        ax.axvline(0.0, color="grey", linewidth=0.8)
+        ax.axhline(0.5, color="grey", linewidth=0.8, linestyle=":")
+        ax.set_xlabel("true static margin (mm; below 0 the combined COM is past an edge)")
+        ax.set_ylabel("model P(stands)")
+        ax.set_title("stability prediction per tower (green: stood in the world, red: fell)", fontsize=10)
+        fig.tight_layout()
+        fig.savefig(out / "prediction_vs_margin.png", dpi=110)
+        plt.close(fig)
 
     sweep_rows = []
     if sweep:
@@ -718,6 +873,16 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
     ]
     if results.get("comparisons"):
         md += ["## Paired comparison (task success)", "", comparisons_table(results["comparisons"]), ""]
+    if pm:
+        md += ["## Stability prediction", "",
+               f"{pm['towers']} towers of {cfg['blocks'][0]}..{cfg['blocks'][1]} blocks drawn like the episodes' but with "
+               f"the static margin uniform in {cfg['predict_margin_m'][0] * 1000:g}..{cfg['predict_margin_m'][1] * 1000:g} "
+               f"mm (below zero they topple), observed with the same sensor noise; the model's P(stands | z0, do(NULL)) "
+               f"from {cfg['predict_samples']} rollouts against one world rollout of the true tower. The static rule "
+               "(stands iff the observed tower's static margin is positive) is what a user without the model would do.",
+               "", prediction_table(pm), "",
+               "![prediction calibration](prediction_calibration.png) ![prediction versus margin](prediction_vs_margin.png)",
+               ""]
     if results["skipped_episodes"]:
         md += [f"Skipped (the drawn initial tower fell in the world): {results['skipped_episodes']}", ""]
     md += ["## Calibration", "", "![calibration](calibration.png)", ""]

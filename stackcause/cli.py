@@ -124,6 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=0.9)
     p.add_argument("--no-given-standing", dest="given_standing", action="store_false",
                    help="the model's belief ignores that the observed tower stands (default: conditioned on it)")
+    p.add_argument("--predict-towers", type=int, default=20, metavar="N",
+                   help="stability prediction: towers to predict against the world (default 20; 0: none)")
+    p.add_argument("--predict-margin", default="-0.006..0.006", metavar="LO..HI",
+                   help="their true static margin, uniform in LO..HI metres; below 0 they topple "
+                        "(default -0.006..0.006; write --predict-margin=-0.004..0.004 for a negative LO)")
+    p.add_argument("--predict-samples", type=int, default=100, metavar="N", help="rollouts per prediction (default 100)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the results (metrics and per-step records) as JSON")
     p.add_argument("--report", type=Path, default=None, metavar="DIR", help="write DIR/report.md with plots")
@@ -420,13 +426,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if args.margin is not None:
             m_lo, _, m_hi = args.margin.partition("..")
             margin = (float(m_lo), float(m_hi or m_lo))
+        p_lo, _, p_hi = args.predict_margin.partition("..")
         cfg = ev.EvalConfig(
             offset_m=args.offset, margin_m=margin,
             episodes=args.episodes, blocks=blocks, place=args.place, sensor_sigma_m=args.sensor_sigma,
             actuation_sigma_m=args.actuation_sigma, model_backend=args.model_backend or args.backend or "mujoco",
             world_backend=args.world_backend, strategies=tuple(args.strategy or ev.STRATEGIES), seed=args.seed,
             grid=args.grid, samples_per_candidate=args.samples_per_candidate, threshold=args.threshold,
-            given_standing=args.given_standing,
+            given_standing=args.given_standing, predict_towers=args.predict_towers,
+            predict_margin_m=(float(p_lo), float(p_hi or p_lo)), predict_samples=args.predict_samples,
         )
     except ValueError as exc:
         raise StackcauseError(f"evaluate: {exc}", field="evaluate") from None
@@ -442,7 +450,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 if math.isclose(sigma, getattr(cfg, axis)):
                     sweep.append(results)  # the main run is this point (all its episodes)
                     continue
-                point = dataclasses.replace(cfg, episodes=args.sweep_episodes or cfg.episodes, **{axis: sigma})
+                point = dataclasses.replace(cfg, episodes=args.sweep_episodes or cfg.episodes, predict_towers=0,
+                                            **{axis: sigma})
                 if log:
                     log(f"sweep: {axis} = {sigma:g}")
                 sweep.append(ev.run_evaluation(point, client, ev.World(backend), log=None))

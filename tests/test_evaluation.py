@@ -118,6 +118,42 @@ def test_near_limit_towers_have_the_drawn_static_margin():
         ev.EvalConfig(margin_m=(0.004, 0.002))
 
 
+def test_prediction_towers_straddle_the_static_limit_and_the_world_agrees():
+    cfg = ev.EvalConfig(**{**SMALL, "blocks": (2, 4), "offset_m": 0.01}, predict_margin_m=(-0.006, 0.006))
+    stood, margins = [], []
+    with create_backend("mujoco") as world_engine:
+        world = ev.World(world_engine)
+        for i in range(12):
+            tower = ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)
+            assert tower == ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)
+            margin = statics.static_margin(tower)
+            assert -0.006 - 1e-6 <= margin <= 0.006 + 1e-6
+            fell, _, _ = world.run(tower, tower.poses)
+            margins.append(margin)
+            stood.append(not fell)
+    assert min(margins) < -0.001 and max(margins) > 0.001
+    # Away from the limit the world does what the static rule says.
+    assert all(s == (m > 0) for s, m in zip(stood, margins) if abs(m) > 0.001)
+    with pytest.raises(ValueError, match="prediction margin"):
+        ev.EvalConfig(predict_margin_m=(0.004, -0.002))
+
+
+def test_prediction_metrics_by_hand():
+    recs = [
+        {"p_stable": 0.9, "stood": True, "static_rule_stands": True, "rollouts": 100, "decision_s": 0.1},
+        {"p_stable": 0.4, "stood": False, "static_rule_stands": True, "rollouts": 100, "decision_s": 0.1},
+        {"p_stable": 0.6, "stood": False, "static_rule_stands": False, "rollouts": 100, "decision_s": 0.1},
+        {"p_stable": 0.2, "stood": True, "static_rule_stands": True, "rollouts": 100, "decision_s": 0.1},
+    ]
+    m = ev.prediction_metrics(recs)
+    assert m["towers"] == 4 and m["stood"] == 2
+    assert m["accuracy"] == pytest.approx(0.5)  # right on towers 0 and 1
+    assert m["static_rule_accuracy"] == pytest.approx(0.75)  # wrong only on tower 1
+    assert m["brier"] == pytest.approx((0.01 + 0.16 + 0.36 + 0.64) / 4)
+    assert m["static_rule_brier"] == pytest.approx(0.25)
+    assert m["model_vs_static_rule"]["only_model_right"] == 1 and m["model_vs_static_rule"]["only_rule_right"] == 2
+
+
 def test_com_margins_are_the_static_rule():
     cfg = ev.EvalConfig(**{**SMALL, "blocks": (3, 4)})
     rng = np.random.default_rng(0)
@@ -139,7 +175,7 @@ def test_com_margins_are_the_static_rule():
 
 def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp_path):
     cfg = ev.EvalConfig(**SMALL, strategies=("centroid", "centre", "random"), model_backend="mujoco",
-                        world_backend="pybullet")
+                        world_backend="pybullet", predict_towers=3, predict_samples=20)
     with create_backend("pybullet") as engine, EmbeddedFarm(workers=1, backend="mujoco") as farm, \
             Client(farm.endpoint) as client:
         world = ev.World(engine)
@@ -147,8 +183,11 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
     assert type(engine).__module__.startswith("plugins.pybullet")
     records = results["records"]
     steps = sum(len(ep["steps"]) for eps in records.values() for ep in eps)
-    # One world rollout per drawn initial tower (its settling) and one per executed placement.
-    assert world.rollouts == cfg.episodes + steps
+    # One world rollout per prediction tower, per drawn initial tower (its settling) and per executed placement.
+    assert world.rollouts == cfg.predict_towers + cfg.episodes + steps
+    preds = results["predictions"]
+    assert [p["tower"] for p in preds] == [0, 1, 2] and all(p["rollouts"] == 20 for p in preds)
+    assert results["prediction_metrics"]["towers"] == 3
     for eps in records.values():
         assert [ep["episode"] for ep in eps] == list(range(cfg.episodes))
         for ep in eps:
@@ -177,6 +216,7 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
     report = ev.write_report(results, tmp_path / "report", sweep=[results], examples=1)
     text = report.read_text()
     assert "| centroid |" in text and "calibration.png" in text and "success_vs_noise.png" in text
+    assert "## Stability prediction" in text and (tmp_path / "report" / "prediction_vs_margin.png").exists()
     assert (tmp_path / "report" / "calibration.png").stat().st_size > 0
     assert list((tmp_path / "report").glob("example-*.png"))
 
@@ -187,7 +227,7 @@ def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
         code = main(["evaluate", "--episodes", "1", "--blocks", "2..2", "--margin", "0.008..0.008", "--offset", "0.01",
                      "--place", "1", "--grid", "2",
                      "--samples-per-candidate", "10", "--strategy", "centre", "com", "--model-backend", "pybullet",
-                     "--world-backend", "mujoco", "--workers", "1", "--json"])
+                     "--world-backend", "mujoco", "--workers", "1", "--predict-towers", "0", "--json"])
     assert code == 0
     results = json.loads(out.getvalue())
     assert results["world_backend"] == "mujoco" and results["config"]["model_backend"] == "pybullet"
