@@ -746,15 +746,19 @@ def comparisons_table(c: dict[str, dict[str, Any]], reference: str = "centroid")
 
 def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[str, Any]] = (),
                  sweep_axis: str = "actuation_sigma_m", examples: int = 2, title: str | None = None,
-                 command: str | None = None) -> Path:
-    """report.md with the metrics table, calibration plot, success-versus-noise plot and example heatmaps."""
+                 command: str | None = None, prediction_sweep: Sequence[dict[str, Any]] = ()) -> Path:
+    """report.md with the metrics table, calibration plot, success-versus-noise plot and example heatmaps.
+
+    ``prediction_sweep``: ``{"sensor_sigma_m", "metrics"}`` of the stability prediction at other sensor sigmas.
+    """
     from stackcause.pictures import _pyplot, placement_picture
     from stackcause.tower import parse_tower as _parse
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps({"results": strip_answers(results),
-                                                  "sweep": [strip_answers(r) for r in sweep]}, indent=1))
+                                                  "sweep": [strip_answers(r) for r in sweep],
+                                                  "prediction_sweep": list(prediction_sweep)}, indent=1))
     plt = _pyplot()
     cfg = results["config"]
     strategies = list(results["metrics"])
@@ -883,6 +887,19 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
                "", prediction_table(pm), "",
                "![prediction calibration](prediction_calibration.png) ![prediction versus margin](prediction_vs_margin.png)",
                ""]
+        if prediction_sweep:
+            rows = sorted([{"sensor_sigma_m": cfg["sensor_sigma_m"], "metrics": pm}, *prediction_sweep],
+                          key=lambda r: r["sensor_sigma_m"])
+            md += ["The same towers observed with other sensor noise (same model, same world):", "",
+                   "| sensor sigma (mm) | model accuracy [95% CI] | model Brier | static rule accuracy [95% CI] | "
+                   "static rule Brier |", "|---|---|---|---|---|"]
+            for r in rows:
+                m = r["metrics"]
+                md.append(f"| {r['sensor_sigma_m'] * 1000:g} | {m['accuracy']:.2f} [{m['accuracy_ci'][0]:.2f}, "
+                          f"{m['accuracy_ci'][1]:.2f}] | {m['brier']:.3f} | {m['static_rule_accuracy']:.2f} "
+                          f"[{m['static_rule_accuracy_ci'][0]:.2f}, {m['static_rule_accuracy_ci'][1]:.2f}] | "
+                          f"{m['static_rule_brier']:.3f} |")
+            md.append("")
     if results["skipped_episodes"]:
         md += [f"Skipped (the drawn initial tower fell in the world): {results['skipped_episodes']}", ""]
     md += ["## Calibration", "", "![calibration](calibration.png)", ""]

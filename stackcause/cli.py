@@ -130,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="their true static margin, uniform in LO..HI metres; below 0 they topple "
                         "(default -0.006..0.006; write --predict-margin=-0.004..0.004 for a negative LO)")
     p.add_argument("--predict-samples", type=int, default=100, metavar="N", help="rollouts per prediction (default 100)")
+    p.add_argument("--predict-sweep", type=float, nargs="*", default=None, metavar="METRES",
+                   help="with --report: the stability prediction again at these sensor sigmas (same towers)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the results (metrics and per-step records) as JSON")
     p.add_argument("--report", type=Path, default=None, metavar="DIR", help="write DIR/report.md with plots")
@@ -443,7 +445,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     with create_backend(cfg.world_backend) as backend, _client(args) as client:
         world = ev.World(backend)
         results = ev.run_evaluation(cfg, client, world, examples=args.examples if args.report else 0, log=log)
-        sweep = []
+        sweep: list[dict[str, Any]] = []
+        prediction_sweep: list[dict[str, Any]] = []
         if args.report is not None:
             axis = "sensor_sigma_m" if args.sweep_sensor else "actuation_sigma_m"
             for sigma in (args.sweep if args.sweep is not None else [0.001, 0.003, 0.006, 0.01]):
@@ -455,9 +458,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 if log:
                     log(f"sweep: {axis} = {sigma:g}")
                 sweep.append(ev.run_evaluation(point, client, ev.World(backend), log=None))
+            for sigma in (args.predict_sweep or []) if cfg.predict_towers else []:
+                if math.isclose(sigma, cfg.sensor_sigma_m):
+                    continue  # the main run's predictions are this point
+                if log:
+                    log(f"prediction sweep: sensor_sigma_m = {sigma:g}")
+                point = dataclasses.replace(cfg, sensor_sigma_m=sigma)
+                predictions = ev.run_predictions(point, client, ev.World(backend))
+                prediction_sweep.append({"sensor_sigma_m": sigma, "metrics": ev.prediction_metrics(predictions)})
     if args.report is not None:
         command = "stackcause evaluate " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else None
         path = ev.write_report(results, args.report, sweep, sweep_axis=axis, examples=args.examples,
+                               prediction_sweep=prediction_sweep,
                                title=f"Evaluation: model {cfg.model_backend}, world {cfg.world_backend}", command=command)
         results["report"] = str(path)
     if args.json:

@@ -213,10 +213,12 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
     centre_steps = [st for ep in records["centre"] for st in ep["steps"]]
     assert all(st["rollouts"] == cfg.samples_per_candidate + st["given_standing"]["draws"] for st in centre_steps)
     assert m["centre"]["rollouts_per_decision"] == np.mean([st["rollouts"] for st in centre_steps])
-    report = ev.write_report(results, tmp_path / "report", sweep=[results], examples=1)
+    report = ev.write_report(results, tmp_path / "report", sweep=[results], examples=1, prediction_sweep=[
+        {"sensor_sigma_m": 0.001, "metrics": results["prediction_metrics"]}])
     text = report.read_text()
     assert "| centroid |" in text and "calibration.png" in text and "success_vs_noise.png" in text
     assert "## Stability prediction" in text and (tmp_path / "report" / "prediction_vs_margin.png").exists()
+    assert "| 1 | " in text and "| 2 | " in text  # the prediction sweep's rows, the main run's 2 mm among them
     assert (tmp_path / "report" / "calibration.png").stat().st_size > 0
     assert list((tmp_path / "report").glob("example-*.png"))
 
