@@ -89,7 +89,7 @@ FINAL_POSE_GRACE_S = 1.0
 _EPISODE_FIELDS = {"v", "name", "description", "tower", "sensor_noise", "actuation_noise", "block", "action", "outcome", "evidence"}
 _REQUEST_FIELDS = {
     "v", "episode", "samples", "contrast_samples", "seed", "backend", "settings", "variables",
-    "flip_samples", "flip_rounds", "flip_top", "grid", "grid_samples", "success_threshold",
+    "flip_samples", "flip_rounds", "flip_top", "grid", "grid_samples", "success_threshold", "given_standing",
 }
 
 
@@ -147,6 +147,7 @@ class ExplainRequest:
     grid: int = 5
     grid_samples: int = 100
     success_threshold: float = 0.95
+    given_standing: bool = True  # every world's true tower stood before the placement (the robot saw it standing)
 
 
 def parse_episode(data: Any, limits: Limits, where: str = "episode") -> Episode:
@@ -274,6 +275,9 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
             if v not in known:
                 raise InvalidInput(f"unknown explanation variable {v!r} (known: {', '.join(known)})", field=f"variables[{k}]")
         variables = tuple(dict.fromkeys(variables))
+    given_standing = data.get("given_standing", True)
+    if not isinstance(given_standing, bool):
+        raise InvalidInput("must be a boolean", field="given_standing")
     return ExplainRequest(
         episode=episode,
         samples=samples,
@@ -290,6 +294,7 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
         grid_samples=int_field(data, "grid_samples", min(samples, 100), 1, limits.max_samples_per_candidate,
                                limit_name="max_samples_per_candidate"),
         success_threshold=float_field(data, "success_threshold", 0.95, 0.5, 1.0),
+        given_standing=given_standing,
     )
 
 
@@ -465,6 +470,12 @@ class Model:
         world[:, -1, 2] = np.maximum(world[:, -1, 2], support_top + hz[:, -1])
         return world
 
+    def tower_poses(self, g: np.ndarray) -> np.ndarray:
+        """``(N, n, 7)``: the true tower S0 of samples ``g`` alone, before the placement (settled)."""
+        g = np.asarray(g)
+        truth = perturb_poses(np.broadcast_to(self.z0, (len(g),) + self.z0.shape), self.sensor_offsets(g))
+        return geometry.settle_heights(self.sizes[: self.n], truth)
+
     def deviations(self, var: str, g: np.ndarray, posterior: bool) -> np.ndarray:
         g = np.asarray(g)
         return self.deviation(var, self.sensor_offsets(g), self.actuation(g, posterior))
@@ -540,7 +551,7 @@ class ExplainPlan:
     # -- job bookkeeping ----------------------------------------------------------
 
     def _world(self, name: str, var: Any, g: np.ndarray, poses: np.ndarray, settings: SimSettings,
-               values: np.ndarray | None = None) -> list[RolloutJob]:
+               values: np.ndarray | None = None, scene: Scene | None = None) -> list[RolloutJob]:
         key = (name, var)
         self.g[key] = np.asarray(g)
         self.fell[key] = np.zeros(len(g), dtype=bool)
@@ -550,7 +561,7 @@ class ExplainPlan:
             self.final[key] = np.zeros((len(g), self.model.n + 1, 7))
         jobs = []
         for chunk in sample_chunks(len(g), self.job_rollouts):
-            jobs.append(RolloutJob(self._keys, self.model.scene, poses[chunk], settings,
+            jobs.append(RolloutJob(self._keys, scene or self.model.scene, poses[chunk], settings,
                                    tag=WorldTag(name, None if isinstance(var, tuple) else var,
                                                 tuple(int(c) for c in chunk), var[1] if isinstance(var, tuple) else None)))
             self._pending.add(self._keys)
@@ -570,7 +581,21 @@ class ExplainPlan:
         grid_g = PRIOR_BASE + np.arange(req.grid_samples)
         for c, cmd in enumerate(self.grid_commands):
             jobs += self._world("grid", ("grid", c), grid_g, m.poses(grid_g, posterior=False, action=cmd), req.settings)
+        if req.given_standing:
+            # The tower alone under do(A = NULL), for the episode's samples and the prior worlds: a world
+            # counts only if its tower stood before the placement, as the robot saw it.
+            before = SimSettings(**{**req.settings.to_dict(), "record_final_poses": False})
+            tower_scene = req.episode.tower.scene
+            jobs += self._world("before", "samples", g, m.tower_poses(g), before, scene=tower_scene)
+            prior_all = PRIOR_BASE + np.arange(max(req.contrast_samples, req.grid_samples))
+            jobs += self._world("before", "prior", prior_all, m.tower_poses(prior_all), before, scene=tower_scene)
         return Step(jobs=jobs)
+
+    def _stood_before(self, which: str, n: int) -> np.ndarray:
+        """Whether the first n worlds of ``which`` (samples | prior) had a tower standing before the placement."""
+        if not self.request.given_standing:
+            return np.ones(n, dtype=bool)
+        return ~self.fell[("before", which)][:n]
 
     def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
         if job.key not in self._pending:
@@ -605,7 +630,7 @@ class ExplainPlan:
 
     def accepted(self) -> np.ndarray:
         fell = self.fell[("factual", None)]
-        ok = fell == self.y
+        ok = (fell == self.y) & self._stood_before("samples", len(fell))
         ev = self.request.episode.final_poses
         if ev is not None:
             final = self.final[("factual", None)]
@@ -618,6 +643,8 @@ class ExplainPlan:
         acc = self.accepted()
         if len(acc) == 0:
             evidence = "outcome" + (" and evidence" if req.episode.release or req.episode.final_poses else "")
+            if req.given_standing:
+                evidence += " with the tower standing before the placement"
             raise ContradictoryEvidence(
                 f"none of {req.samples} samples of the model reproduces the observed {evidence} "
                 f"(the tower {req.episode.outcome}): its probability is below "
@@ -631,7 +658,8 @@ class ExplainPlan:
             zero = np.zeros((len(acc), 3))
             jobs += self._world("necessity", var, acc, m.poses(acc, posterior=True, var=var, value=zero), req.settings)
             contrast_fell = self.fell[("contrast", var)]
-            flipped = np.flatnonzero(contrast_fell != self.y)  # prior worlds with the opposite outcome at x'
+            # prior worlds (whose tower stood before the placement) with the opposite outcome at x'
+            flipped = np.flatnonzero((contrast_fell != self.y) & self._stood_before("prior", len(contrast_fell)))
             if len(flipped):
                 g = self.g[("contrast", var)][flipped]
                 partner = acc[flipped % len(acc)]
@@ -703,14 +731,14 @@ class ExplainPlan:
 
     def _estimates(self, var: str) -> dict[str, Any]:
         acc = self.acc
-        M = self.request.contrast_samples
+        M = int(self._stood_before("prior", self.request.contrast_samples).sum())
         if var not in self.active:
             # X is at its contrast value in every sample: the counterfactual world is the factual one.
             return {"pn": _est(0, len(acc)), "ps": _est(None, 0), "pns": _est(0, M), "trivial": True}
         nec = self.fell[("necessity", var)]
         pn_count = int(np.sum(nec != self.y))
         contrast = self.fell[("contrast", var)]
-        flipped = np.flatnonzero(contrast != self.y)
+        flipped = np.flatnonzero((contrast != self.y) & self._stood_before("prior", len(contrast)))
         suff = self.fell.get(("sufficiency", var))
         ps_count = int(np.sum(suff == self.y)) if suff is not None else 0
         return {"pn": _est(pn_count, len(acc)), "ps": _est(ps_count, len(flipped)), "pns": _est(ps_count, M),
@@ -744,6 +772,7 @@ class ExplainPlan:
             "seed": req.seed,
             "samples": req.samples,
             "contrast_samples": req.contrast_samples,
+            "given_standing": self._given_standing_summary(),
             "accepted": int(len(self.acc)),
             "effective_sample_size": float(len(self.acc)),
             "acceptance_rate": len(self.acc) / req.samples,
@@ -771,6 +800,15 @@ class ExplainPlan:
             "support_block": ep.tower.blocks[self.model.support].name,
         }
 
+    def _given_standing_summary(self) -> dict[str, Any] | None:
+        """How many of the episode's samples and of the prior worlds had a tower standing before the placement."""
+        if not self.request.given_standing:
+            return None
+        samples, prior = self.fell[("before", "samples")], self.fell[("before", "prior")]
+        return {"samples": int(len(samples)), "samples_stood": int((~samples).sum()),
+                "prior_worlds": int(len(prior)), "prior_stood": int((~prior).sum()),
+                "p_tower_stands": float((~prior).mean())}
+
     def _flip_summary(self, var: str) -> dict[str, Any] | None:
         f = self.flip.get(var)
         if f is None:
@@ -793,9 +831,12 @@ class ExplainPlan:
         if not self.grid_commands:
             return None
         cands = []
+        standing = self._stood_before("prior", self.request.grid_samples)
+        n = int(standing.sum())
+        if n == 0:
+            return None
         for c, cmd in enumerate(self.grid_commands):
-            stood = int(np.sum(~self.fell[("grid", ("grid", c))]))
-            n = self.request.grid_samples
+            stood = int(np.sum(~self.fell[("grid", ("grid", c))] & standing))
             lo, hi = stats.wilson_interval(stood, n)
             cands.append({"x": float(cmd[0]), "y": float(cmd[1]), "yaw": float(cmd[2]),
                           "distance_m": float(np.hypot(*(cmd[:2] - self.model.command[:2]))),
@@ -806,7 +847,7 @@ class ExplainPlan:
         nearest = min(better, key=lambda c: (c["distance_m"], -c["p_stands"], c["x"], c["y"])) if better else None
         best = max(cands, key=lambda c: (c["p_stands"], -c["distance_m"]))
         return {"command": command, "nearest_success": nearest, "best": best, "threshold": thr,
-                "samples": self.request.grid_samples, "candidates": cands,
+                "samples": n, "candidates": cands,
                 "meaning": "P(stands | z0, do(A = a)) over a grid around the command (prior worlds, common random numbers)"}
 
     def _sentence(self, causes: list[dict[str, Any]], contrastive: dict[str, Any] | None) -> str:
@@ -987,6 +1028,9 @@ def format_explanation(answer: dict[str, Any]) -> str:
         f"evidence (effective sample size {answer['effective_sample_size']:.0f}); {answer['contrast_samples']} prior "
         f"worlds for sufficiency; {answer['rollouts']} rollouts, {answer.get('backend', '?')}, seed {answer['seed']}"
         + (f", {answer['elapsed_s']:.1f} s" if "elapsed_s" in answer else ""),
+        *([f"  given the tower stood before the placement: {g['samples_stood']} of {g['samples']} samples and "
+           f"{g['prior_stood']} of {g['prior_worlds']} prior worlds stood (P = {g['p_tower_stands']:.3f})"]
+          if (g := answer.get("given_standing")) else []),
         f"  {'rank':4s} {'cause':44s} {'PN':18s} {'PS':18s} {'PNS':18s} abducted vs nominal",
     ]
     for k, c in enumerate(answer["causes"], 1):

@@ -163,6 +163,41 @@ def test_the_answer_does_not_depend_on_the_order_results_arrive_in(backend):
     assert reference["accepted"] > 0 and len(reference["causes"]) == 4  # actuation, sensor, action, block:b1
 
 
+# --- the tower stood before the placement ---------------------------------------------------
+
+
+def test_worlds_count_only_if_the_tower_stood_before_the_placement(backend):
+    # Top pair's centre of mass 2.5 mm inside the bottom block's edge, 3 mm sensor noise: about a quarter
+    # of the belief's towers fall on their own. The robot saw this one standing, so those are not
+    # explanations of why it fell once the block was placed.
+    blocks = [cube("b0"), cube("b1", x=0.015, level=1), cube("b2", x=0.03, level=2)]
+    ep = episode(blocks, action_x=0.03, sensor=0.003, actuation=0.004)
+    request = {"samples": 80, "contrast_samples": 80, "grid": 3, "grid_samples": 40, **{k: v for k, v in SMALL.items() if k != "grid"}}
+    plan = ExplainPlan(parse_explain({"episode": ep, **request}, Limits()))
+    given = run_plan(plan, backend)
+    plain = explain(backend, ep, given_standing=False, **request)
+    g = given["given_standing"]
+    assert plain["given_standing"] is None and g["samples"] == 80 and g["prior_worlds"] == 80
+    assert 0 < g["samples_stood"] < 80 and 0 < g["prior_stood"] < 80
+    # Accepted = consistent with the fall AND standing before it: a subset of the plain answer's.
+    assert 0 < given["accepted"] < plain["accepted"] <= 80
+    acc = plan.acc
+    before = backend.simulate(plan.request.episode.tower.scene, plan.model.tower_poses(acc), plan.request.settings)
+    assert not before.fell.any()
+    # PNS is over the prior worlds that stood; the contrastive search too.
+    c = by_variable(given)["actuation"]
+    assert c["pns"]["samples"] == g["prior_stood"]
+    assert given["contrastive"]["samples"] == int((~plan.fell[("before", "prior")][:40]).sum())
+    # Same answer whatever the job size.
+    assert run_plan(ExplainPlan(parse_explain({"episode": ep, **request}, Limits()), job_rollouts=9), backend) == given
+
+
+def test_given_standing_must_be_a_boolean():
+    with pytest.raises(InvalidInput) as info:
+        parse_explain({"episode": episode([cube("b0")]), "given_standing": 1}, Limits())
+    assert info.value.field == "given_standing"
+
+
 # --- contradictory evidence and validation ------------------------------------------------
 
 
