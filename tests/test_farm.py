@@ -109,8 +109,6 @@ def test_bad_requests_get_error_replies_and_the_coordinator_keeps_serving(client
 
 
 def _raw(client: Client, name: str, payload: bytes):
-    import zenoh
-
     from stackcause import errors, protocol
 
     for reply in client.session.get(protocol.api_key(name), payload=payload):

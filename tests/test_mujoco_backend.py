@@ -24,51 +24,13 @@ from stackcause.backends import BackendRegistry, make_registry  # noqa: E402
 from stackcause.errors import InvalidInput, SimulationFailed  # noqa: E402
 from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings  # noqa: E402
 
+from .scenes import MIXED, column, com_margin_m, cube_scene, mixed_scene, noisy_poses, staircase  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
-CUBE = 0.05
 FIELDS = ("fell", "block_fell", "max_displacement_m", "max_tilt_deg", "sim_time_s", "final_poses")
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def cube_scene(n: int) -> Scene:
-    return Scene(tuple(BlockBody(f"cube{i}", (CUBE, CUBE, CUBE), 0.1, 0.5) for i in range(n)))
-
-
-def column(scene: Scene, xy: np.ndarray | None = None) -> np.ndarray:
-    """Poses (n, 7) of an axis-aligned column of flat-lying blocks resting on the table."""
-    heights = np.array([b.size_m[2] for b in scene.bodies])
-    pose = np.zeros((scene.n_blocks, 7))
-    if xy is not None:
-        pose[:, :2] = xy
-    pose[:, 2] = np.cumsum(heights) - heights / 2
-    pose[:, 6] = 1.0
-    return pose
-
-
-def com_margin_m(scene: Scene, xy: np.ndarray) -> float:
-    """Signed static margin of an axis-aligned column (negative: it must fall)."""
-    sizes = np.array([b.size_m for b in scene.bodies])
-    masses = np.array([b.mass_kg for b in scene.bodies])
-    margin = np.inf
-    for k in range(scene.n_blocks - 1):
-        above = masses[k + 1 :]
-        com = (xy[k + 1 :] * above[:, None]).sum(0) / above.sum()
-        lo = np.maximum(xy[k] - sizes[k, :2] / 2, xy[k + 1] - sizes[k + 1, :2] / 2)
-        hi = np.minimum(xy[k] + sizes[k, :2] / 2, xy[k + 1] + sizes[k + 1, :2] / 2)
-        margin = min(margin, float(np.min(np.concatenate([com - lo, hi - com]))))
-    return margin
-
-
-def noisy_poses(scene: Scene, rollouts: int, sd_m: float, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    poses = np.repeat(column(scene)[None], rollouts, axis=0)
-    poses[:, :, :2] += rng.normal(0.0, sd_m, size=(rollouts, scene.n_blocks, 2))
-    yaw = rng.normal(0.0, 0.05, size=(rollouts, scene.n_blocks))
-    poses[:, :, 5] = np.sin(yaw / 2)
-    poses[:, :, 6] = np.cos(yaw / 2)
-    return poses
 
 
 def rows(out: RolloutOutcomes, index: np.ndarray) -> RolloutOutcomes:
@@ -313,29 +275,6 @@ def test_a_block_lying_on_its_side_rests_without_moving(backend):
     assert alone.max_displacement_m[0] == both.max_displacement_m[1]
 
 
-def _staircase(scene: Scene, direction: np.ndarray, target_m: float) -> np.ndarray:
-    """xy offsets along ``direction`` (per interface) scaled to a COM margin of ``target_m``."""
-
-    def xy_at(scale: float) -> np.ndarray:
-        xy = np.zeros((scene.n_blocks, 2))
-        xy[1:] = np.cumsum(direction * scale, axis=0)
-        return xy
-
-    lo, hi = 0.0, 1.0
-    while com_margin_m(scene, xy_at(hi)) > target_m:
-        hi *= 2
-    for _ in range(50):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if com_margin_m(scene, xy_at(mid)) > target_m else (lo, mid)
-    return xy_at((lo + hi) / 2)
-
-
-MIXED = {
-    "cube": (0.05, 0.05, 0.05),
-    "slab": (0.06, 0.06, 0.02),
-    "wide": (0.08, 0.08, 0.04),
-    "narrow": (0.04, 0.04, 0.04),
-}
 MIXED_TOWERS = [
     ("wide-on-narrow", ["narrow", "wide"], [(1.0, 0.0)]),
     ("slabs", ["slab", "slab", "slab", "slab"], [(1.0, 0.2), (0.8, 0.3), (1.0, 0.1)]),
@@ -353,12 +292,10 @@ MIXED_TOWERS = [
 @pytest.mark.parametrize("stable", [True, False], ids=["stable", "unstable"])
 def test_mixed_towers_follow_the_centre_of_mass_rule(backend, name, kinds, steps, stable):
     """A margin of 6% of the narrowest width either side of the tipping limit is called right."""
-    scene = Scene(
-        tuple(BlockBody(f"{k}{i}", MIXED[k], 800.0 * float(np.prod(MIXED[k])), 0.5) for i, k in enumerate(kinds))
-    )
+    scene = mixed_scene(kinds, density=800.0)
     narrowest = min(min(MIXED[k][:2]) for k in kinds)
     target = (0.06 if stable else -0.06) * narrowest
-    xy = _staircase(scene, np.array(steps, dtype=float), target)
+    xy = staircase(scene, np.array(steps, dtype=float), target)
     assert com_margin_m(scene, xy) == pytest.approx(target, abs=1e-6)
     out = backend.simulate(scene, column(scene, xy)[None], SimSettings())
     assert bool(out.fell[0]) is (not stable)

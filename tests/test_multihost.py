@@ -36,7 +36,7 @@ from coordinator.queries import PLANNERS
 from coordinator.requests import Limits
 from stackcause.backends import create_backend
 
-from .towers import aligned, column
+from .towers import column
 
 pytestmark = [pytest.mark.netns, pytest.mark.farm]
 
