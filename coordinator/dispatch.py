@@ -189,6 +189,7 @@ class Dispatcher:
         self.errors: collections.deque[dict[str, Any]] = collections.deque(maxlen=self.config.recent_errors)
         self.completed_rollouts = 0
         self.completed_queries = 0
+        self.abandoned_queries = 0  # cancelled by their client (QueryAbandoned)
         self._rate_window: collections.deque[tuple[float, int]] = collections.deque()
 
     # -- entry point --------------------------------------------------------------
@@ -205,6 +206,7 @@ class Dispatcher:
             self._on_attempt(event, out)
         elif isinstance(event, QueryAbandoned):
             if event.query_id in self.queries:
+                self.abandoned_queries += 1
                 self._finish(self.queries[event.query_id], out, None)
         elif isinstance(event, Tick):
             self._on_tick(event, out)
@@ -508,6 +510,7 @@ class Dispatcher:
             "queries_active": len(self.queries),
             "queries_limit": self.config.max_active_queries,
             "queries_completed": self.completed_queries,
+            "queries_cancelled": self.abandoned_queries,
             "rollouts_completed": self.completed_rollouts,
             "rollouts_per_s": sum(window) / span if window else 0.0,
             "recent_errors": list(self.errors),

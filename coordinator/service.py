@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from stackcause import protocol
-from stackcause.errors import StackcauseError, UnknownQuery
+from stackcause.errors import InvalidInput, QueryCancelled, StackcauseError, UnknownQuery
 
 from . import dispatch
 from .plans import QueryPlan
@@ -48,12 +48,33 @@ class _OpenQuery:
     want_progress: bool
     plan: QueryPlan
     last_progress: float = 0.0
+    client_id: str | None = None  # the client's own id for the query (selector parameter ``id``), for cancel
 
 
 @dataclass
 class _StatusRequest:
     query: Any
     as_json: bool
+
+
+@dataclass
+class _CancelRequest:
+    query: Any
+    as_json: bool
+    client_id: str
+
+
+MAX_CLIENT_ID = 64
+
+
+def selector_parameters(text: str) -> dict[str, str]:
+    """``a=1;b`` (Zenoh's separator) or ``a=1&b`` into a dict; a bare name maps to ``"true"``."""
+    out: dict[str, str] = {}
+    for part in text.replace("&", ";").split(";"):
+        if part:
+            name, _, value = part.partition("=")
+            out[name] = value if _ else "true"
+    return out
 
 
 class CoordinatorService:
@@ -72,6 +93,7 @@ class CoordinatorService:
         self._stop = threading.Event()
         self._engine = threading.Thread(target=self._run, name="stackcause-coordinator", daemon=True)
         self._worker_keys: dict[str, str] = {}
+        self._by_client: dict[str, str] = {}  # client id -> query id, while the query is open
 
     # -- lifecycle ----------------------------------------------------------------
 
@@ -141,10 +163,19 @@ class CoordinatorService:
             if name == "status":
                 self._events.put(_StatusRequest(query, as_json))
                 return
+            if name == "cancel":
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                body = protocol.decode_request(payload, encoding)
+                client_id = body.get("id") if isinstance(body, dict) else None
+                if not isinstance(client_id, str) or not 0 < len(client_id) <= MAX_CLIENT_ID:
+                    raise InvalidInput(f"must be the query's id, a string of 1..{MAX_CLIENT_ID} characters", field="id",
+                                       limit=MAX_CLIENT_ID)
+                self._events.put(_CancelRequest(query, as_json, client_id))
+                return
             planner = PLANNERS.get(name)
             if planner is None:
                 raise UnknownQuery(
-                    f"no query named {name!r}; this coordinator answers: status, {', '.join(sorted(PLANNERS))}",
+                    f"no query named {name!r}; this coordinator answers: status, cancel, {', '.join(sorted(PLANNERS))}",
                     field="key_expr",
                 )
             payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -157,10 +188,14 @@ class CoordinatorService:
             log.exception("request on %s failed", key)
             self._reply_error(query, StackcauseError(f"internal error: {type(exc).__name__}: {exc}"), as_json)
             return
-        params = str(query.parameters) if query.parameters is not None else ""
-        want_progress = "progress" in params.split(";")[0].split("&") or "progress=true" in params
+        params = selector_parameters(str(query.parameters) if query.parameters is not None else "")
+        want_progress = params.get("progress", "false") == "true"
+        client_id = params.get("id") or None
+        if client_id is not None and len(client_id) > MAX_CLIENT_ID:
+            client_id = None  # not one this coordinator can be asked to cancel; the query still runs
         query_id = f"{self._prefix}-{next(self._ids)}"
-        self._events.put((query_id, _OpenQuery(query, as_json, time.monotonic(), want_progress, plan)))
+        self._events.put((query_id, _OpenQuery(query, as_json, time.monotonic(), want_progress, plan,
+                                               client_id=client_id)))
 
     # -- engine thread -------------------------------------------------------------
 
@@ -190,9 +225,14 @@ class CoordinatorService:
         if isinstance(item, _StatusRequest):
             self._reply_ok(item.query, self.dispatcher.status(self.clock()), item.as_json)
             return
+        if isinstance(item, _CancelRequest):
+            self._cancel(item)
+            return
         if isinstance(item, tuple):
             query_id, open_query = item
             self._open[query_id] = open_query
+            if open_query.client_id is not None:
+                self._by_client[open_query.client_id] = query_id
             item = dispatch.QuerySubmitted(query_id, open_query.plan, self.clock())
         for instruction in self.dispatcher.handle(item):
             self._execute(instruction)
@@ -208,16 +248,37 @@ class CoordinatorService:
             except Exception:
                 log.warning("could not send cancel to %s", ins.worker_id)
         elif isinstance(ins, dispatch.ReplyAnswer):
-            open_query = self._open.pop(ins.query_id, None)
+            open_query = self._pop_open(ins.query_id)
             if open_query is not None:
                 answer = dict(ins.answer)
                 answer["query_id"] = ins.query_id
                 answer["elapsed_s"] = time.monotonic() - open_query.started
                 self._reply_ok(open_query.query, answer, open_query.as_json)
         elif isinstance(ins, dispatch.ReplyError):
-            open_query = self._open.pop(ins.query_id, None)
+            open_query = self._pop_open(ins.query_id)
             if open_query is not None:
                 self._reply_error(open_query.query, ins.error, open_query.as_json)
+
+    def _pop_open(self, query_id: str) -> _OpenQuery | None:
+        open_query = self._open.pop(query_id, None)
+        if open_query is not None and open_query.client_id is not None:
+            if self._by_client.get(open_query.client_id) == query_id:
+                del self._by_client[open_query.client_id]
+        return open_query
+
+    def _cancel(self, request: _CancelRequest) -> None:
+        """The client gave up on a query: stop its jobs on the workers, free its slot, say so to both."""
+        query_id = self._by_client.get(request.client_id)
+        open_query = self._pop_open(query_id) if query_id is not None else None
+        if open_query is None:
+            self._reply_ok(request.query, {"query": "cancel", "cancelled": False, "id": request.client_id},
+                           request.as_json)
+            return
+        for instruction in self.dispatcher.handle(dispatch.QueryAbandoned(query_id, self.clock())):
+            self._execute(instruction)
+        self._reply_error(open_query.query, QueryCancelled("cancelled by the client"), open_query.as_json)
+        self._reply_ok(request.query, {"query": "cancel", "cancelled": True, "id": request.client_id,
+                                       "query_id": query_id}, request.as_json)
 
     def _send(self, ins: dispatch.SendJob) -> None:
         job = ins.job

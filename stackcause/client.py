@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+import uuid
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -166,8 +167,13 @@ class Client:
     def status(self) -> dict[str, Any]:
         return self.query("status", {})
 
-    def query(self, name: str, request: dict[str, Any], *, progress: ProgressCallback | None = None) -> dict[str, Any]:
-        """Send one request and wait for its answer (or raise its error)."""
+    def query(self, name: str, request: dict[str, Any], *, progress: ProgressCallback | None = None,
+              timeout_s: float | None = None) -> dict[str, Any]:
+        """Send one request and wait for its answer (or raise its error).
+
+        If the answer does not come in time (``timeout_s``, default the client's) or the wait is interrupted,
+        the query is cancelled on the coordinator, so the farm does not keep working for nobody."""
+        timeout = self.timeout_s if timeout_s is None else timeout_s
         import zenoh
 
         done = threading.Event()
@@ -183,12 +189,18 @@ class Client:
                     return
                 box["answer"] = body
             else:
+                raw = reply.err.payload.to_bytes()
                 try:
-                    box["error"] = from_wire(protocol.decode_message(reply.err.payload.to_bytes(), _is_json(reply.err.encoding)))
+                    box["error"] = from_wire(protocol.decode_message(raw, _is_json(reply.err.encoding)))
                 except Exception:
-                    box["error"] = StackcauseError(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+                    text = raw.decode("utf-8", "replace")
+                    if text == "Timeout":  # Zenoh's own reply when the get's timeout ran out
+                        box["timeout"] = True
+                    else:
+                        box["error"] = StackcauseError(text)
 
-        selector = protocol.api_key(name) + ("?progress=true" if progress is not None else "")
+        client_id = uuid.uuid4().hex  # lets this client cancel the query if it stops waiting
+        selector = protocol.api_key(name) + f"?id={client_id}" + (";progress=true" if progress is not None else "")
         started = time.monotonic()
         self.session.get(
             selector,
@@ -196,16 +208,30 @@ class Client:
             payload=protocol.encode_message(request),
             encoding=zenoh.Encoding(protocol.MSGPACK_ENCODING),
             consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=self.timeout_s,
+            timeout=timeout,
         )
-        done.wait(self.timeout_s + 5.0)
+        try:
+            done.wait(timeout + 5.0)
+        except BaseException:  # interrupted (Ctrl-C): do not leave the farm working for nobody
+            if name not in ("status", "cancel"):
+                self.cancel(client_id)
+            raise
         if "error" in box:
             raise box["error"]
         if "answer" in box:
             return box["answer"]
-        if time.monotonic() - started >= self.timeout_s:
-            raise QueryTimeout(f"no answer to {name!r} within {self.timeout_s:g} s")
+        if box.get("timeout") or time.monotonic() - started >= timeout:
+            if name not in ("status", "cancel"):
+                self.cancel(client_id)
+            raise QueryTimeout(f"no answer to {name!r} within {timeout:g} s (cancelled on the coordinator)")
         raise CoordinatorUnreachable(f"no coordinator answered on {protocol.api_key(name)}")
+
+    def cancel(self, client_id: str, timeout_s: float = 2.0) -> bool:
+        """Ask the coordinator to stop the query this client sent with ``client_id``; True if it was running."""
+        try:
+            return bool(self.query("cancel", {"id": client_id}, timeout_s=timeout_s).get("cancelled"))
+        except StackcauseError:
+            return False
 
 
 def _is_json(encoding: Any) -> bool:

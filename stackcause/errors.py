@@ -15,6 +15,7 @@
     │   ├── NoWorkers                no live worker serves the requested backend
     │   ├── Busy                     the coordinator's bounded queues are full; retry later
     │   ├── QueryTimeout             the query did not finish within its deadline
+    │   ├── QueryCancelled           the client that asked cancelled the query
     │   └── CoordinatorUnreachable   the client found no coordinator on the API key
     └── ContradictoryEvidence        the evidence has zero probability under the model
 
@@ -99,6 +100,10 @@ class Busy(FarmError):
 
 class QueryTimeout(FarmError):
     code = "timeout"
+
+
+class QueryCancelled(FarmError):
+    code = "cancelled"
 
 
 class CoordinatorUnreachable(FarmError):

@@ -172,3 +172,23 @@ def test_deterministic_engine_errors_fail_the_query_without_retry():
     [err] = of_type(res, d.ReplyError)
     assert "boom" in err.error.message
     assert of_type(res, d.CancelJobs)
+
+
+def test_an_abandoned_query_cancels_its_jobs_frees_its_slot_and_ignores_late_results():
+    disp = d.Dispatcher(d.DispatchConfig(max_active_queries=1))
+    disp.handle(d.WorkerJoined("w1", "mujoco", 2, 0.0))
+    out = sends(disp.handle(d.QuerySubmitted("q", plan(), 0.0)))
+    assert len(out) == 4
+    cancelled = disp.handle(d.QueryAbandoned("q", 0.1))
+    cancels = of_type(cancelled, d.CancelJobs)
+    assert {c.worker_id for c in cancels} == {"w1"}
+    assert sorted(j for c in cancels for j in c.job_ids) == sorted(s.job_id for s in out)
+    assert not of_type(cancelled, d.ReplyAnswer) and not of_type(cancelled, d.ReplyError)  # the shell replies
+    assert disp.status(0.1)["queries_cancelled"] == 1 and disp.status(0.1)["queries_active"] == 0
+    # A late result is ignored and sends nothing more; the slot takes a new query.
+    late = disp.handle(d.AttemptFinished(out[0].attempt_id, 0.2, outcomes=outcomes_for(out[0].job)))
+    assert not sends(late) and not of_type(late, d.ReplyAnswer)
+    assert sends(disp.handle(d.QuerySubmitted("q2", plan(), 0.3)))
+    unknown = disp.handle(d.QueryAbandoned("no-such-query", 0.4))  # nothing to cancel, nothing to reply
+    assert not of_type(unknown, d.CancelJobs) and not of_type(unknown, d.ReplyError)
+    assert disp.status(0.4)["queries_cancelled"] == 1

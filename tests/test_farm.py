@@ -20,7 +20,7 @@ from coordinator.plans import StabilityPlan
 from coordinator.requests import Limits, parse_stability
 from stackcause import Client
 from stackcause.backends import create_backend
-from stackcause.errors import InvalidInput, LimitExceeded, MalformedPayload, NoWorkers, UnknownQuery
+from stackcause.errors import InvalidInput, LimitExceeded, MalformedPayload, NoWorkers, QueryTimeout, UnknownQuery
 
 from .towers import aligned, column
 
@@ -150,6 +150,34 @@ def test_concurrent_queries_from_several_clients(farm):
              "sensor_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
         ) if k < 4 else results[k - 4]
         same_estimate(results[k], expected)
+
+
+def test_a_client_that_stops_waiting_cancels_its_query(farm):
+    samples = 20_000  # 10 noisy blocks: tens of seconds of work for two workers
+    big = {"tower": aligned(10).to_dict(), "samples": samples, "seed": 1,
+           "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
+    with Client(farm.endpoint, timeout_s=60) as client:
+        before = client.status()
+        with pytest.raises(QueryTimeout, match="cancelled on the coordinator"):
+            client.query("stability", big, timeout_s=1.5)
+        status = client.status()
+        assert status["queries_active"] == 0
+        assert status["queries_cancelled"] == before["queries_cancelled"] + 1
+        # The workers stop too: what is still in flight finishes, nothing new is sent.
+        deadline = time.monotonic() + 10
+        while client.status()["jobs_in_flight"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        done = client.status()["rollouts_completed"]
+        time.sleep(0.5)
+        after = client.status()
+        assert after["jobs_in_flight"] == 0 and after["rollouts_completed"] == done
+        assert done - before["rollouts_completed"] < samples / 2
+        # Unknown ids are not an error, bad ones are; the farm keeps serving.
+        assert client.cancel("not-a-query-of-mine") is False
+        with pytest.raises(InvalidInput) as info:
+            client.query("cancel", {"id": 5})
+        assert info.value.field == "id"
+        assert client.stability(aligned(2), samples=5)["p_stable"] == 1.0
 
 
 def test_status_reports_workers_and_throughput(client):
