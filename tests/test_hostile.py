@@ -143,6 +143,22 @@ def test_hostile_requests_all_get_error_replies(session, request, as_json):
     fuzz_count["n"] += 1
 
 
+@pytest.mark.parametrize("body", [
+    b"", b"\xc1", msgpack.packb([1]), msgpack.packb({}), msgpack.packb({"id": 5}), msgpack.packb({"id": None}),
+    msgpack.packb({"id": ""}), msgpack.packb({"id": "x" * 65}), msgpack.packb({"id": ["a"]}),
+], ids=["empty", "reserved-byte", "list", "no-id", "int", "null", "empty-id", "too-long", "list-id"])
+def test_hostile_cancel_requests_get_error_replies(session, body):
+    reply = send(session, body, name="cancel")
+    assert reply.err is not None
+    err = msgpack.unpackb(reply.err.payload.to_bytes())
+    assert err["code"] in {"malformed", "invalid_input"} and err["message"], err
+
+
+def test_cancelling_what_is_not_running_is_an_answer_not_an_error(session):
+    reply = send(session, msgpack.packb({"id": "f" * 32}), name="cancel")
+    assert msgpack.unpackb(reply.ok.payload.to_bytes()) == {"query": "cancel", "cancelled": False, "id": "f" * 32}
+
+
 def test_the_fuzz_ran_a_thousand_requests_and_the_coordinator_still_answers(session):
     assert fuzz_count["n"] >= 1000
     reply = send(session, msgpack.packb(VALID))
