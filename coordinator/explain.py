@@ -90,7 +90,10 @@ _EPISODE_FIELDS = {"v", "name", "description", "tower", "sensor_noise", "actuati
 _REQUEST_FIELDS = {
     "v", "episode", "samples", "contrast_samples", "seed", "backend", "settings", "variables",
     "flip_samples", "flip_rounds", "flip_top", "grid", "grid_samples", "success_threshold", "given_standing",
+    "min_accepted", "max_samples",
 }
+ROUND_MARGIN = 1.25  # a further abduction round asks for this much more than the acceptance rate says
+MAX_SAMPLES_FACTOR = 10  # default max_samples: this many times samples (within the configured limit)
 
 
 # --- the episode -------------------------------------------------------------------
@@ -148,6 +151,8 @@ class ExplainRequest:
     grid_samples: int = 100
     success_threshold: float = 0.95
     given_standing: bool = True  # every world's true tower stood before the placement (the robot saw it standing)
+    min_accepted: int | None = None  # draw further abduction rounds until this many samples are consistent
+    max_samples: int | None = None  # ... or this many were drawn in all
 
 
 def parse_episode(data: Any, limits: Limits, where: str = "episode") -> Episode:
@@ -278,6 +283,16 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
     given_standing = data.get("given_standing", True)
     if not isinstance(given_standing, bool):
         raise InvalidInput("must be a boolean", field="given_standing")
+    min_accepted = None
+    max_samples = samples
+    if data.get("min_accepted") is not None:
+        min_accepted = int_field(data, "min_accepted", 1, 1, limits.max_explain_samples,
+                                 limit_name="max_explain_samples")
+        max_samples = int_field(data, "max_samples", min(limits.max_explain_samples, MAX_SAMPLES_FACTOR * samples),
+                                samples, limits.max_explain_samples, limit_name="max_explain_samples")
+    elif data.get("max_samples") is not None:
+        raise InvalidInput("max_samples bounds the rounds min_accepted asks for; give min_accepted too",
+                           field="max_samples")
     return ExplainRequest(
         episode=episode,
         samples=samples,
@@ -295,6 +310,8 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
                                limit_name="max_samples_per_candidate"),
         success_threshold=float_field(data, "success_threshold", 0.95, 0.5, 1.0),
         given_standing=given_standing,
+        min_accepted=min_accepted,
+        max_samples=max_samples,
     )
 
 
@@ -547,6 +564,8 @@ class ExplainPlan:
         self.grid_commands = self.model.grid(request.grid)
         self.flip: dict[str, dict[str, np.ndarray]] = {}
         self.flip_round = 0
+        self.drawn = 0  # abduction samples drawn so far (indices 0 .. drawn - 1)
+        self.rounds = 0  # further abduction rounds drawn (min_accepted)
 
     # -- job bookkeeping ----------------------------------------------------------
 
@@ -572,8 +591,7 @@ class ExplainPlan:
     def start(self) -> Step:
         req, m = self.request, self.model
         self.phase = "abduction"
-        g = np.arange(req.samples)
-        jobs = self._world("factual", None, g, m.poses(g, posterior=True), self.factual_settings)
+        jobs = self._abduction_round(0, req.samples)
         prior = PRIOR_BASE + np.arange(req.contrast_samples)
         for var in self.active:
             zero = np.zeros((len(prior), 3))
@@ -586,10 +604,47 @@ class ExplainPlan:
             # counts only if its tower stood before the placement, as the robot saw it.
             before = SimSettings(**{**req.settings.to_dict(), "record_final_poses": False})
             tower_scene = req.episode.tower.scene
-            jobs += self._world("before", "samples", g, m.tower_poses(g), before, scene=tower_scene)
             prior_all = PRIOR_BASE + np.arange(max(req.contrast_samples, req.grid_samples))
             jobs += self._world("before", "prior", prior_all, m.tower_poses(prior_all), before, scene=tower_scene)
         return Step(jobs=jobs)
+
+    def _abduction_round(self, lo: int, hi: int) -> list[RolloutJob]:
+        """Factual worlds (and, with given_standing, the tower alone) of abduction samples [lo, hi)."""
+        req, m = self.request, self.model
+        g = np.arange(lo, hi)
+        first = lo == 0
+        var_f = None if first else ("factual", self.rounds)
+        jobs = self._world("factual", var_f, g, m.poses(g, posterior=True), self.factual_settings)
+        if req.given_standing:
+            before = SimSettings(**{**req.settings.to_dict(), "record_final_poses": False})
+            var_b = "samples" if first else ("before", self.rounds)
+            jobs += self._world("before", var_b, g, m.tower_poses(g), before, scene=req.episode.tower.scene)
+        self.drawn = hi
+        return jobs
+
+    def _merge_round(self) -> None:
+        """Append the last abduction round's worlds to the episode's sample lists (index order kept)."""
+        for base, extra in ((("factual", None), ("factual", ("factual", self.rounds))),
+                            (("before", "samples"), ("before", ("before", self.rounds)))):
+            if extra not in self.fell:
+                continue
+            self.fell[base] = np.concatenate([self.fell[base], self.fell.pop(extra)])
+            self.g[base] = np.concatenate([self.g[base], self.g.pop(extra)])
+            if extra in self.final:
+                self.final[base] = np.concatenate([self.final[base], self.final.pop(extra)])
+
+    def _more_samples(self) -> Step | None:
+        """Another abduction round while fewer than ``min_accepted`` are consistent and draws remain."""
+        req = self.request
+        if req.min_accepted is None:
+            return None
+        n_acc = len(self.accepted())
+        if n_acc >= req.min_accepted or self.drawn >= req.max_samples:
+            return None
+        rate = max(n_acc, 1) / self.drawn
+        size = max(math.ceil(req.samples / 4), math.ceil((req.min_accepted - n_acc) / rate * ROUND_MARGIN))
+        self.rounds += 1
+        return Step(jobs=self._abduction_round(self.drawn, min(req.max_samples, self.drawn + size)))
 
     def _stood_before(self, which: str, n: int) -> np.ndarray:
         """Whether the first n worlds of ``which`` (samples | prior) had a tower standing before the placement."""
@@ -619,7 +674,9 @@ class ExplainPlan:
 
     def _next_phase(self) -> Step:
         if self.phase == "abduction":
-            return self._start_twins()
+            self._merge_round()
+            more = self._more_samples()
+            return more if more is not None else self._start_twins()
         if self.phase == "twins":
             return self._start_flips()
         if self.phase == "flips":
@@ -646,11 +703,11 @@ class ExplainPlan:
             if req.given_standing:
                 evidence += " with the tower standing before the placement"
             raise ContradictoryEvidence(
-                f"none of {req.samples} samples of the model reproduces the observed {evidence} "
+                f"none of {self.drawn} samples of the model reproduces the observed {evidence} "
                 f"(the tower {req.episode.outcome}): its probability is below "
-                f"{stats.wilson_interval(0, req.samples)[1]:.2g} at 95%, and likely zero. Check the episode "
+                f"{stats.wilson_interval(0, self.drawn)[1]:.2g} at 95%, and likely zero. Check the episode "
                 "(noise models, command, outcome) or ask for more samples",
-                field="episode", samples=req.samples)
+                field="episode", samples=self.drawn)
         self.acc = acc
         self.phase = "twins"
         jobs: list[RolloutJob] = []
@@ -770,12 +827,13 @@ class ExplainPlan:
             "episode": ep.name,
             "outcome": ep.outcome,
             "seed": req.seed,
-            "samples": req.samples,
+            "samples": self.drawn,
+            "abduction_rounds": self.rounds + 1,
             "contrast_samples": req.contrast_samples,
             "given_standing": self._given_standing_summary(),
             "accepted": int(len(self.acc)),
             "effective_sample_size": float(len(self.acc)),
-            "acceptance_rate": len(self.acc) / req.samples,
+            "acceptance_rate": len(self.acc) / self.drawn,
             "evidence": [e for e, on in (("outcome", True), ("release_pose", ep.release is not None),
                                          ("final_poses", ep.final_poses is not None)) if on],
             "method": {
@@ -1025,7 +1083,9 @@ def format_explanation(answer: dict[str, Any]) -> str:
     lines = [
         answer["summary"],
         f"  outcome {answer['outcome']}; {answer['accepted']} of {answer['samples']} samples consistent with the "
-        f"evidence (effective sample size {answer['effective_sample_size']:.0f}); {answer['contrast_samples']} prior "
+        f"evidence (effective sample size {answer['effective_sample_size']:.0f}"
+        + (f", {answer['abduction_rounds']} rounds" if answer.get("abduction_rounds", 1) > 1 else "")
+        + f"); {answer['contrast_samples']} prior "
         f"worlds for sufficiency; {answer['rollouts']} rollouts, {answer.get('backend', '?')}, seed {answer['seed']}"
         + (f", {answer['elapsed_s']:.1f} s" if "elapsed_s" in answer else ""),
         *([f"  given the tower stood before the placement: {g['samples_stood']} of {g['samples']} samples and "

@@ -63,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("explain", help="why did the tower fall (or stand)? counterfactual PN/PS/PNS per cause")
     p.add_argument("episode", type=Path, metavar="EPISODE.json", help="an episode file (docs/explain.md)")
     p.add_argument("--samples", type=int, default=1000, help="abduction samples (default 1000)")
+    p.add_argument("--min-accepted", type=int, default=None, metavar="N",
+                   help="draw more samples until N are consistent with the evidence (up to --max-samples)")
+    p.add_argument("--max-samples", type=int, default=None, metavar="N",
+                   help="with --min-accepted: at most N abduction samples in all (default 10 x --samples)")
     p.add_argument("--seed", type=int, default=0)
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
@@ -279,7 +283,10 @@ def cmd_explain(args: argparse.Namespace) -> int:
     episode = load_episode(args.episode)  # fail fast on a bad file, before a farm starts
     with _client(args) as client:
         with _progress(str(args.episode)) as bar:
-            answer = client.explain(episode, samples=args.samples, seed=args.seed, backend=args.backend, progress=bar)
+            options = {k: v for k, v in (("min_accepted", args.min_accepted), ("max_samples", args.max_samples))
+                       if v is not None}
+            answer = client.explain(episode, samples=args.samples, seed=args.seed, backend=args.backend, progress=bar,
+                                    **options)
     answer = {"episode_file": str(args.episode), **answer}
     if args.plot is not None:
         from .pictures import explanation_picture

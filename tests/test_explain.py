@@ -135,6 +135,30 @@ def test_pn_on_the_one_dimensional_toy_matches_numerical_integration(backend, ex
         assert lo <= truth[f"pn_{var}"] <= hi, (var, truth[f"pn_{var}"], causes[var]["pn"])
 
 
+def test_min_accepted_draws_rounds_until_enough_samples_are_consistent(backend, examples_dir):
+    # The toy's fall has probability ~0.037: 100 samples give ~4 consistent ones.
+    ep = load_episode(examples_dir / "episode_toy.json")
+    fixed = {"contrast_samples": 20, "grid": 0, "flip_top": 0, "grid_samples": 10}
+    answer = explain(backend, ep, samples=100, min_accepted=25, max_samples=3000, **fixed)
+    assert answer["accepted"] >= 25 and answer["abduction_rounds"] > 1 and answer["samples"] > 100
+    assert answer["acceptance_rate"] == answer["accepted"] / answer["samples"]
+    # Exactly the answer of one round of that many samples: rounds only decide how many are drawn.
+    once = explain(backend, ep, samples=answer["samples"], **fixed)
+    assert once["abduction_rounds"] == 1
+    assert {**once, "abduction_rounds": None} == {**answer, "abduction_rounds": None}
+    # The draw limit holds; job size does not change the answer.
+    capped = explain(backend, ep, samples=100, min_accepted=10_000, max_samples=400, **fixed)
+    assert capped["samples"] == 400
+    request = parse_explain({"episode": ep, "samples": 100, "min_accepted": 25, "max_samples": 3000, **fixed}, Limits())
+    assert run_plan(ExplainPlan(request, job_rollouts=9), backend) == answer
+    with pytest.raises(InvalidInput) as info:
+        parse_explain({"episode": ep, "samples": 100, "max_samples": 50, "min_accepted": 5}, Limits())
+    assert info.value.field == "max_samples"
+    with pytest.raises(InvalidInput) as info:
+        parse_explain({"episode": ep, "max_samples": 500}, Limits())
+    assert info.value.field == "max_samples"
+
+
 # --- determinism --------------------------------------------------------------------
 
 
