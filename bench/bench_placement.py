@@ -49,6 +49,9 @@ def request(n_blocks, grid, cap, exhaustive, impute="convex"):
         "tower": tower(TOWERS[n_blocks]).to_dict(),
         "block": {"name": "next", "size": [CUBE] * 3, "mass": 0.1},
         "grid": grid, "samples_per_candidate": cap, "seed": 7, "exhaustive": exhaustive, "impute": impute,
+        # The plan itself is measured: the conditioning on the tower standing (its own NULL rollouts,
+        # about 1.25 x cap on these towers, which always stand) is the same for both modes.
+        "given_standing": False,
         "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
         "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003},
     }
