@@ -47,7 +47,6 @@ the highest estimate wins.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,6 +60,7 @@ from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_block
 
 from .evidence import GivenStanding, StandingEvidence
+from .lattice import in_hull, in_shadow, lattice_hull
 from .plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
 from .requests import (
     MAX_SEED,
@@ -72,13 +72,13 @@ from .requests import (
     settings_field,
     tower_field,
 )
+from .stopping import clopper_pearson, judge, looks_for
 
 DEFAULT_GRID = 11
 DEFAULT_THRESHOLD = 0.9
 DEFAULT_SAMPLES_PER_CANDIDATE = 100
 DEFAULT_ALPHA = 0.01  # per look; 0.05 let a near-threshold column flip (docs/placement.md)
 MAX_YAWS = 16
-FIRST_LOOKS = (10, 20, 30, 50, 75)
 STRATEGIES = ("centroid", "argmax")
 IMPUTE_MODES = ("convex", "none")
 LIKELY_STAND = 0.5  # probe choice only (see PlacementPlan._probes); any value is sound
@@ -287,160 +287,6 @@ class CandidateGrid:
         c, s = math.cos(self.frame_yaw), math.sin(self.frame_yaw)
         d = np.asarray(xy, dtype=float) - self.centre
         return np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c])
-
-
-# --- the stopping rule ---------------------------------------------------------------
-
-
-@functools.lru_cache(maxsize=65536)
-def _binom_tail_ge(s: int, n: int, p: float) -> float:
-    """P(X >= s) for X ~ Binomial(n, p)."""
-    if s <= 0:
-        return 1.0
-    if s > n:
-        return 0.0
-    if p <= 0.0:
-        return 0.0
-    if p >= 1.0:
-        return 1.0
-    k = np.arange(s, n + 1)
-    logpmf = (
-        math.lgamma(n + 1) - np.array([math.lgamma(x + 1) + math.lgamma(n - x + 1) for x in k])
-        + k * math.log(p) + (n - k) * math.log1p(-p)
-    )
-    return float(np.exp(logpmf).sum())
-
-
-@functools.lru_cache(maxsize=65536)
-def clopper_pearson(s: int, n: int, alpha: float) -> tuple[float, float]:
-    """One-sided (1 - alpha) Clopper-Pearson bounds: (lower, upper) on p from s of n."""
-    if n <= 0:
-        return (0.0, 1.0)
-
-    def solve(f, target: float) -> float:  # f increasing in p; find p with f(p) = target
-        lo, hi = 0.0, 1.0
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            if f(mid) < target:
-                lo = mid
-            else:
-                hi = mid
-        return 0.5 * (lo + hi)
-
-    lower = 0.0 if s == 0 else (alpha ** (1.0 / n) if s == n else solve(lambda p: _binom_tail_ge(s, n, p), alpha))
-    upper = 1.0 if s == n else (1.0 - alpha ** (1.0 / n) if s == 0 else solve(lambda p: _binom_tail_ge(s + 1, n, p), 1.0 - alpha))
-    return (lower, upper)
-
-
-def looks_for(cap: int, exhaustive: bool) -> tuple[int, ...]:
-    """The fixed sample counts at which a candidate may be judged."""
-    if exhaustive:
-        return (cap,)
-    looks = [v for v in FIRST_LOOKS if v < cap]
-    v = looks[-1] * 2 if looks else cap
-    while v < cap:
-        looks.append(v)
-        v *= 2
-    looks.append(cap)
-    return tuple(looks)
-
-
-def stood_needed(threshold: float, cap: int) -> int:
-    """Stood samples out of ``cap`` for the estimate to clear the threshold."""
-    return max(0, math.ceil(threshold * cap - 1e-9))
-
-
-def judge(stood: int, n: int, cap: int, threshold: float, alpha: float) -> str | None:
-    """'above', 'below' or None (sample on), from ``stood`` of the first ``n`` samples."""
-    need = stood_needed(threshold, cap)
-    if stood >= need:
-        return "above"  # even all falls in the rest leave the cap's estimate at or over the threshold
-    if n - stood > cap - need:
-        return "below"  # the cap's estimate can no longer reach the threshold
-    if n >= cap:
-        return "above" if stood >= need else "below"
-    lower, upper = clopper_pearson(stood, n, alpha)
-    if lower >= threshold:
-        return "above"
-    if upper < threshold:
-        return "below"
-    return None
-
-
-# --- per-sample convexity (imputation) ---------------------------------------------------
-#
-# For one sample k (one true tower S0 and one actuation draw Wa, shared by every
-# candidate) the static centre-of-mass rule makes the set of commanded positions
-# where the tower stands convex, for a fixed yaw. Candidates of one yaw sit on an
-# integer lattice (column i, row j) that is an affine image of their positions, so
-# convexity is tested exactly in integer lattice coordinates:
-#
-# - stood: x lies in the convex hull of the positions simulated as stood;
-# - fell: some position c simulated as fell lies in conv(stood positions + x),
-#   i.e. x is beyond c on a ray from the stood hull through c.
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def lattice_hull(points: np.ndarray) -> np.ndarray:
-    """Counter-clockwise hull vertices of integer points (collinear points dropped)."""
-    pts = sorted(set(map(tuple, np.asarray(points, dtype=np.int64).tolist())))
-    if len(pts) <= 2:
-        return np.array(pts, dtype=np.int64).reshape(-1, 2)
-
-    def cross(o: tuple, a: tuple, b: tuple) -> int:
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower: list[tuple] = []
-    for q in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], q) <= 0:
-            lower.pop()
-        lower.append(q)
-    upper: list[tuple] = []
-    for q in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], q) <= 0:
-            upper.pop()
-        upper.append(q)
-    hull = lower[:-1] + upper[:-1]
-    return np.array(hull if len(hull) >= 2 else pts[:1], dtype=np.int64).reshape(-1, 2)
-
-
-def in_hull(hull: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Which integer points x (m, 2) lie in the convex hull with vertices ``hull`` (boundary included)."""
-    x = np.asarray(x, dtype=np.int64).reshape(-1, 2)
-    if len(hull) == 0:
-        return np.zeros(len(x), dtype=bool)
-    if len(hull) == 1:
-        return np.all(x == hull[0], axis=1)
-    if len(hull) == 2:
-        a, b = hull
-        d = b - a
-        return (_cross(d, x - a) == 0) & ((x - a) @ d >= 0) & ((x - b) @ (-d) >= 0)
-    inside = np.ones(len(x), dtype=bool)
-    for i in range(len(hull)):
-        a, b = hull[i], hull[(i + 1) % len(hull)]
-        inside &= _cross(b - a, x - a) >= 0
-    return inside
-
-
-def in_shadow(hull: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Points x (other than c) with c in conv(hull + x): beyond c as seen from the hull (c outside it)."""
-    x = np.asarray(x, dtype=np.int64).reshape(-1, 2)
-    d = c[None, :] - hull  # directions from the hull's vertices through c
-    cr = _cross(d[:, None, :], d[None, :, :])  # cr[i, j] = cross(d_i, d_j)
-    right = np.flatnonzero(np.all(cr >= 0, axis=1))  # every other direction counter-clockwise of it
-    left = np.flatnonzero(np.all(cr <= 0, axis=1))
-    if not len(right) or not len(left):
-        return np.zeros(len(x), dtype=bool)
-    dr, dl = d[right[0]], d[left[0]]
-    v = x - c[None, :]
-    out = (_cross(dr, v) >= 0) & (_cross(v, dl) >= 0) & np.any(v != 0, axis=1)
-    if _cross(dr, dl) == 0:  # one direction: a ray, not a line
-        out &= v @ dr > 0
-    return out
-
 
 
 # --- the plan ----------------------------------------------------------------------------

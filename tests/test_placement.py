@@ -13,15 +13,9 @@ import numpy as np
 import pytest
 
 from coordinator.local import run_plan
-from coordinator.placement import (
-    PlacementPlan,
-    clopper_pearson,
-    in_hull,
-    in_shadow,
-    judge,
-    lattice_hull,
-    parse_placement,
-)
+from coordinator.lattice import in_hull, in_shadow, lattice_hull
+from coordinator.placement import PlacementPlan, parse_placement
+from coordinator.stopping import clopper_pearson, judge
 from coordinator.requests import Limits
 from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput, LimitExceeded
