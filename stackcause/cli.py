@@ -278,7 +278,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
-    from coordinator.explain import format_explanation, load_episode
+    from coordinator.episodes import load_episode
+    from coordinator.explain import format_explanation
 
     episode = load_episode(args.episode)  # fail fast on a bad file, before a farm starts
     with _client(args) as client:

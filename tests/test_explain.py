@@ -14,7 +14,8 @@ import random
 import numpy as np
 import pytest
 
-from coordinator.explain import ExplainPlan, load_episode, parse_explain
+from coordinator.episodes import load_episode
+from coordinator.explain import ExplainPlan, parse_explain
 from coordinator.local import run_plan
 from coordinator.requests import Limits
 from stackcause import Client
