@@ -24,7 +24,15 @@ accuracy and Brier are comparable):
 - ``random``: a uniformly random position of the block's centre on the top face.
 
 The baselines' P(stands) is a placement query with the one explicit candidate
-(``candidates``), sampled to the cap with the same common random numbers.
+(``candidates``), sampled to the cap with the same common random numbers. Every
+placement query's belief is conditioned on the observed tower standing unless
+``given_standing`` is off (coordinator/evidence.py).
+
+Stability prediction (``predict_towers``): towers drawn like the episodes' but
+with the static margin uniform in ``predict_margin_m`` (below zero they
+topple), observed with the sensor noise; the model's P(stands | z0, do(NULL))
+(a stability query) against one world rollout of the true tower, beside the
+static rule on the observation.
 
 Pure parts (episode draws, observation, execution poses, baseline choices,
 metrics) are separate from the loop that talks to the model and the world
