@@ -764,6 +764,8 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob("example-*.png"):  # an earlier report's examples, which this one may not have
+        stale.unlink()
     (out / "results.json").write_text(json.dumps({"results": strip_answers(results),
                                                   "sweep": [strip_answers(r) for r in sweep],
                                                   "prediction_sweep": list(prediction_sweep)}, indent=1))
