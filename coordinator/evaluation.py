@@ -524,10 +524,24 @@ class World:
         return bool(out.fell[0]), out.final_poses[0], float(out.max_displacement_m[0])
 
 
+def at_rest(tower: Tower) -> Tower:
+    """The tower as rigid blocks at rest: each block laid flat (x, y and yaw kept) and settled onto its supports.
+
+    A world rollout's final poses carry its contact solver's residue: micro-tilts of ~0.01 deg and
+    interpenetrations of a few um. Carried into the next step as the true state, they are not physics
+    but numerics, and the MuJoCo backend turns them into falls: a tower with 4 mm static margin, every
+    block tilted 0.003 deg, topples when a block is added (docs/evaluation.md). The world's answer to a
+    step is where the blocks went and whether the tower fell; the state it hands on is that, at rest.
+    """
+    poses = tower.poses.copy()
+    poses[:, 3:7] = geometry.yaw_quat(yaw_of(poses[:, 3:7]))
+    return tower.with_poses(geometry.settle_heights(tower.sizes, poses))
+
+
 def settle_in_world(world: World, episode: Episode) -> Tower | None:
-    """The drawn initial tower after one world rollout (its own contact equilibrium); None if it fell."""
+    """The drawn initial tower after one world rollout (where its blocks came to rest); None if it fell."""
     fell, final, _ = world.run(episode.initial, episode.initial.poses)
-    return None if fell else episode.initial.with_poses(final)
+    return None if fell else at_rest(episode.initial.with_poses(final))
 
 
 def decide(cfg: EvalConfig, model: Model, strategy: str, observed: Tower, block: Block, e: int, t: int) -> dict[str, Any]:
@@ -593,7 +607,7 @@ def run_episode(cfg: EvalConfig, model: Model, world: World, strategy: str, epis
         if not stood:
             completed = False
             break
-        true_tower = true_tower.with_block(block).with_poses(final)
+        true_tower = at_rest(true_tower.with_block(block).with_poses(final))
     return {"episode": episode.index, "strategy": strategy, "initial_blocks": start.n_blocks,
             "completed": completed, "placed": sum(s["stood"] for s in steps), "steps": steps}
 

@@ -244,3 +244,18 @@ def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
         assert st["given_standing"]["draws"] == 13 and st["given_standing"]["p_tower_stands"] == 1.0  # 8 mm margin
         assert st["rollouts"] == 10 + 13  # the candidate to the cap, and one round of belief samples
     assert results["records"]["centre"][0]["steps"][0]["commanded"]["u"] == pytest.approx(0.0)
+
+
+def test_the_world_hands_on_its_tower_at_rest():
+    cfg = ev.EvalConfig(**{**SMALL, "blocks": (4, 4), "offset_m": 0.01, "margin_m": (0.004, 0.004)})
+    tower = ev.draw_episode(cfg, 0).initial
+    noisy = tower.poses.copy()
+    noisy[:, 2] -= np.arange(tower.n_blocks) * 3e-6  # interpenetration of a few um, as a solver leaves it
+    tilt = np.array([np.sin(np.radians(0.01) / 2), 0.0, 0.0, np.cos(np.radians(0.01) / 2)])
+    x, y, z, w = tilt
+    for i in range(tower.n_blocks):  # a 0.01 deg tilt about x on top of each block's yaw
+        x2, y2, z2, w2 = noisy[i, 3:7]
+        noisy[i, 3:7] = [w * x2 + x * w2 + y * z2 - z * y2, w * y2 - x * z2 + y * w2 + z * x2,
+                         w * z2 + x * y2 - y * x2 + z * w2, w * w2 - x * x2 - y * y2 - z * z2]
+    rested = ev.at_rest(tower.with_poses(noisy))
+    np.testing.assert_allclose(rested.poses, tower.poses, atol=1e-9)  # flat, touching, x, y and yaw kept
