@@ -81,3 +81,15 @@ def noisy_poses(scene: Scene, rollouts: int, sd_m: float, seed: int) -> np.ndarr
     poses[:, :, 5] = np.sin(yaw / 2)
     poses[:, :, 6] = np.cos(yaw / 2)
     return poses
+
+
+def tilted_column(scene: Scene, xy: np.ndarray, tilt_deg: float) -> np.ndarray:
+    """A column with every block turned ``tilt_deg`` about x (the kind of residue a solver or a perception
+    system leaves), each resting on the tilted block below."""
+    poses = column(scene, xy)
+    half = np.radians(tilt_deg) / 2
+    poses[:, 3:7] = [np.sin(half), 0.0, 0.0, np.cos(half)]
+    sizes = np.array([b.size_m for b in scene.bodies])
+    hz = 0.5 * (sizes[:, 2] * np.cos(2 * half) + sizes[:, 1] * np.sin(2 * half))
+    poses[:, 2] = np.cumsum(2 * hz) - hz
+    return poses

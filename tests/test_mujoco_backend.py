@@ -24,7 +24,7 @@ from stackcause.backends import BackendRegistry, make_registry  # noqa: E402
 from stackcause.errors import InvalidInput, SimulationFailed  # noqa: E402
 from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings  # noqa: E402
 
-from .scenes import MIXED, column, com_margin_m, cube_scene, mixed_scene, noisy_poses, staircase  # noqa: E402
+from .scenes import MIXED, column, com_margin_m, cube_scene, mixed_scene, noisy_poses, staircase, tilted_column  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 FIELDS = ("fell", "block_fell", "max_displacement_m", "max_tilt_deg", "sim_time_s", "final_poses")
@@ -299,3 +299,12 @@ def test_mixed_towers_follow_the_centre_of_mass_rule(backend, name, kinds, steps
     assert com_margin_m(scene, xy) == pytest.approx(target, abs=1e-6)
     out = backend.simulate(scene, column(scene, xy)[None], SimSettings())
     assert bool(out.fell[0]) is (not stable)
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: the MuJoCo backend topples near-limit towers whose "
+                   "blocks are tilted by thousandths of a degree (docs/engines-mujoco.md); remove when fixed")
+def test_a_near_limit_staircase_tilted_by_thousandths_of_a_degree_still_stands(backend):
+    scene = cube_scene(6)
+    xy = staircase(scene, np.array([(0.7, 0.7)] * 5), 0.005)  # 5 mm inside the static limit
+    assert not backend.simulate(scene, column(scene, xy)[None], SimSettings()).fell[0]
+    assert not backend.simulate(scene, tilted_column(scene, xy, 0.003)[None], SimSettings()).fell[0]
