@@ -33,7 +33,7 @@ from typing import Any, Callable
 import numpy as np
 
 from stackcause.noise import PlanarNoise, sample_true_states
-from stackcause.physics import RolloutOutcomes, Scene, SimSettings
+from stackcause.physics import RolloutOutcomes, SimSettings
 from stackcause.tower import Tower
 
 from .plans import DEFAULT_JOB_ROLLOUTS, QueryPlan, RolloutJob, Step
