@@ -766,6 +766,27 @@ def comparisons_table(c: dict[str, dict[str, Any]], reference: str = "centroid")
 # --- the report ------------------------------------------------------------------------
 
 
+def _calibration_plot(plt: Any, curves: dict[str, list[dict[str, Any]]], xlabel: str, title: str, path: Path) -> None:
+    """Observed frequency of standing against the bin-mean prediction, one curve per name, counts annotated."""
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1, label="perfect calibration")
+    for name, calibration in curves.items():
+        bins = [b for b in calibration if b["count"]]
+        ax.plot([b["mean_p"] for b in bins], [b["stood_rate"] for b in bins], marker="o", label=name)
+        for b in bins:
+            ax.annotate(str(b["count"]), (b["mean_p"], b["stood_rate"]), fontsize=6, xytext=(3, -8),
+                        textcoords="offset points")
+    ax.set_xlim(-0.02, 1.02)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel(f"{xlabel} (bin mean)")
+    ax.set_ylabel("observed frequency of standing")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[str, Any]] = (),
                  sweep_axis: str = "actuation_sigma_m", examples: int = 2, title: str | None = None,
                  command: str | None = None, prediction_sweep: Sequence[dict[str, Any]] = ()) -> Path:
@@ -787,42 +808,14 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
     cfg = results["config"]
     strategies = list(results["metrics"])
 
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1, label="perfect calibration")
-    for s in strategies:
-        bins = [b for b in results["metrics"][s]["calibration"] if b["count"]]
-        ax.plot([b["mean_p"] for b in bins], [b["stood_rate"] for b in bins], marker="o", label=s)
-        for b in bins:
-            ax.annotate(str(b["count"]), (b["mean_p"], b["stood_rate"]), fontsize=6, xytext=(3, -8),
-                        textcoords="offset points")
-    ax.set_xlim(-0.02, 1.02)
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_xlabel("predicted P(stands) (bin mean)")
-    ax.set_ylabel("observed frequency of standing")
-    ax.set_title(f"calibration, {CALIBRATION_BINS} bins (numbers: placements)", fontsize=10)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "calibration.png", dpi=110)
-    plt.close(fig)
+    _calibration_plot(plt, {s: results["metrics"][s]["calibration"] for s in strategies}, "predicted P(stands)",
+                      f"calibration, {CALIBRATION_BINS} bins (numbers: placements)", out / "calibration.png")
 
     pm = results.get("prediction_metrics")
     if pm:
-        fig, ax = plt.subplots(figsize=(5.5, 5))
-        ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1, label="perfect calibration")
-        bins = [b for b in pm["calibration"] if b["count"]]
-        ax.plot([b["mean_p"] for b in bins], [b["stood_rate"] for b in bins], marker="o", label="model")
-        for b in bins:
-            ax.annotate(str(b["count"]), (b["mean_p"], b["stood_rate"]), fontsize=6, xytext=(3, -8),
-                        textcoords="offset points")
-        ax.set_xlim(-0.02, 1.02)
-        ax.set_ylim(-0.02, 1.02)
-        ax.set_xlabel("predicted P(tower stands) (bin mean)")
-        ax.set_ylabel("observed frequency of standing")
-        ax.set_title(f"stability prediction, {CALIBRATION_BINS} bins (numbers: towers)", fontsize=10)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "prediction_calibration.png", dpi=110)
-        plt.close(fig)
+        _calibration_plot(plt, {"model": pm["calibration"]}, "predicted P(tower stands)",
+                          f"stability prediction, {CALIBRATION_BINS} bins (numbers: towers)",
+                          out / "prediction_calibration.png")
         fig, ax = plt.subplots(figsize=(6, 4))
         preds = results["predictions"]
         xs = np.array([r["static_margin_m"] * 1000 for r in preds])
