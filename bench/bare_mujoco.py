@@ -1,7 +1,7 @@
 """The same MuJoCo rollouts as the plugin, in the plainest possible loop.
 
 ``bare_rollouts`` compiles each scene with the plugin's own model builder
-(``plugins.mujoco_engine.compile_scene``: same MJCF, same solver and contact
+(``stackcause.plugins.mujoco_engine.compile_scene``: same MJCF, same solver and contact
 settings) and applies the same "fell" / "stood" / horizon rule on the same check
 schedule, one rollout at a time with ``mj_step`` and plain Python arithmetic. It
 skips everything the plugin adds on top: input validation, batched stepping,
@@ -27,7 +27,7 @@ if __package__ in (None, ""):
 
 import mujoco  # noqa: E402
 
-from plugins.mujoco_engine import compile_scene, parse_options, poses_to_qpos, up_axes_of  # noqa: E402
+from stackcause.plugins.mujoco_engine import compile_scene, parse_options, poses_to_qpos, up_axes_of  # noqa: E402
 from stackcause.physics import Scene, SimSettings  # noqa: E402
 
 
@@ -94,7 +94,7 @@ def bare_rollouts(
 
 
 def _demo() -> None:
-    from plugins.mujoco_engine import MujocoBackend
+    from stackcause.plugins.mujoco_engine import MujocoBackend
     from stackcause.physics import BlockBody
 
     rng = np.random.default_rng(0)

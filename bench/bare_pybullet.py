@@ -1,7 +1,7 @@
 """The same PyBullet rollouts as the plugin, in the plainest possible loop.
 
 ``bare_rollouts`` builds each world with the plugin's own helpers
-(``plugins.pybullet_engine.build_world``, same solver settings) and applies the
+(``stackcause.plugins.pybullet_engine.build_world``, same solver settings) and applies the
 same "fell" / "stood" / horizon rule on the same check schedule, but skips
 everything the plugin adds on top: input validation, the outcome record,
 max displacement and tilt, the post-fall grace period, final poses. Its
@@ -23,7 +23,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from plugins.pybullet_engine import CheckSchedule, EngineSettings, RolloutPlan, build_world, pb  # noqa: E402
+from stackcause.plugins.pybullet_engine import CheckSchedule, EngineSettings, RolloutPlan, build_world, pb  # noqa: E402
 from stackcause.physics import Scene, SimSettings  # noqa: E402
 
 _CLIENT: int | None = None
@@ -84,7 +84,7 @@ def bare_rollouts(
 
 
 def _demo() -> None:
-    from plugins.pybullet_engine import PybulletBackend
+    from stackcause.plugins.pybullet_engine import PybulletBackend
     from stackcause.physics import BlockBody
 
     rng = np.random.default_rng(0)

@@ -14,9 +14,9 @@ import json
 import time
 from pathlib import Path
 
-from coordinator.explain import ExplainPlan, parse_explain
-from coordinator.local import run_plan
-from coordinator.requests import Limits
+from stackcause.coordinator.explain import ExplainPlan, parse_explain
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.requests import Limits
 from stackcause.backends import create_backend
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     farm = client = None
     backend = None
     if args.farm:
-        from coordinator.embedded import EmbeddedFarm
+        from stackcause.coordinator.embedded import EmbeddedFarm
         from stackcause import Client
 
         farm = EmbeddedFarm(backend="mujoco").__enter__()

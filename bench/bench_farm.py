@@ -21,10 +21,10 @@ import statistics
 import time
 from pathlib import Path
 
-from coordinator.embedded import EmbeddedFarm
-from coordinator.local import run_plan
-from coordinator.plans import StabilityPlan
-from coordinator.requests import Limits, parse_stability
+from stackcause.coordinator.embedded import EmbeddedFarm
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.plans import StabilityPlan
+from stackcause.coordinator.requests import Limits, parse_stability
 from stackcause import Client
 from stackcause.backends import create_backend
 from stackcause.tower import parse_tower

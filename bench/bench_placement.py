@@ -23,9 +23,9 @@ import argparse
 import json
 import time
 
-from coordinator.local import run_plan
-from coordinator.placement import PlacementPlan, parse_placement
-from coordinator.requests import Limits
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.placement import PlacementPlan, parse_placement
+from stackcause.coordinator.requests import Limits
 from stackcause.backends import create_backend
 from stackcause.tower import parse_tower
 
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
                       f"{len(a['cleared']):>7} {match!s:>5} {int(imputed.sum()):>7} {violations:>10} "
                       f"{e['imputation_conflicts']:>7}/{row['exhaustive_falls']}", flush=True)
     if not args.no_farm and 5 in sizes:
-        from coordinator.embedded import EmbeddedFarm
+        from stackcause.coordinator.embedded import EmbeddedFarm
         from stackcause import Client
 
         with EmbeddedFarm(workers=2, backend="mujoco") as farm, Client(farm.endpoint, timeout_s=900) as client:

@@ -1,6 +1,6 @@
 """Dispatch bookkeeping as a pure state machine: stimuli in, instructions out.
 
-The Zenoh shell (:mod:`coordinator.service`) turns network events into the
+The Zenoh shell (:mod:`stackcause.coordinator.service`) turns network events into the
 stimuli below, feeds them to :meth:`Dispatcher.handle` one at a time from a
 single thread, and carries out the instructions it gets back. Nothing here
 touches the network or the clock: time comes in on every stimulus.

@@ -30,7 +30,7 @@ def default_worker_count() -> int:
 
 
 def worker_command(backend: str, connect: str, threads: int = 1, extra: Sequence[str] = ()) -> list[str]:
-    return [sys.executable, "-m", "workers", "--backend", backend, "--connect", connect, "--threads", str(threads),
+    return [sys.executable, "-P", "-m", "stackcause.workers", "--backend", backend, "--connect", connect, "--threads", str(threads),
             "--parent-pid", str(os.getpid()), *extra]
 
 

@@ -315,7 +315,7 @@ class PlacementPlan:
     def __init__(self, request: PlacementRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, lookahead: int = 0,
                  state_indices: np.ndarray | None = None):
         """``state_indices``: the belief's sample indices to use as samples 0, 1, ... (the standing ones, from
-        :class:`coordinator.evidence.StandingEvidence`); the cap is then their number. None: 0 .. cap - 1."""
+        :class:`stackcause.coordinator.evidence.StandingEvidence`); the cap is then their number. None: 0 .. cap - 1."""
         self.request = request
         self.backend = request.backend
         self.job_rollouts = max(1, int(job_rollouts))

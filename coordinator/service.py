@@ -3,7 +3,7 @@
 Threads:
 - Zenoh callback threads decode and validate API requests (errors are replied
   at once) and turn job replies and liveliness changes into stimuli.
-- One engine thread owns the :class:`~coordinator.dispatch.Dispatcher`: it
+- One engine thread owns the :class:`~stackcause.coordinator.dispatch.Dispatcher`: it
   takes stimuli from a queue, one at a time, and carries out the instructions.
 
 Nothing blocks a Zenoh network thread; every callback only decodes and enqueues.

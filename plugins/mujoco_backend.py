@@ -1,7 +1,7 @@
 """The built-in MuJoCo physics backend, as a stackcause plugin.
 
 Registers the backend type ``mujoco``. Importing this module does not import
-MuJoCo: the engine (``plugins.mujoco_engine``) loads when a backend is created,
+MuJoCo: the engine (``stackcause.plugins.mujoco_engine``) loads when a backend is created,
 so listing backends works without MuJoCo installed.
 """
 
@@ -31,7 +31,7 @@ OPTIONS = {
 
 def create(**options: Any) -> PhysicsBackend:
     """A MuJoCo backend; raises InvalidInput (also a ValueError) naming a bad option."""
-    from plugins.mujoco_engine import MujocoBackend
+    from stackcause.plugins.mujoco_engine import MujocoBackend
 
     return MujocoBackend(**options)
 

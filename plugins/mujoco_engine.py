@@ -1,6 +1,6 @@
 """The MuJoCo engine behind the stackcause batch interface.
 
-Imported only when a ``mujoco`` backend is created (see ``plugins.mujoco_backend``).
+Imported only when a ``mujoco`` backend is created (see ``stackcause.plugins.mujoco_backend``).
 
 Model. A scene compiles to one MJCF model: a table plane at z = 0 and one
 free-jointed box per block, with the block's mass and the inertia of a uniform

@@ -1,7 +1,7 @@
 """The PyBullet physics backend as a stackcause plugin.
 
 Registering it does not import pybullet: the engine module
-(:mod:`plugins.pybullet_engine`) is imported when a backend is created, so the
+(:mod:`stackcause.plugins.pybullet_engine`) is imported when a backend is created, so the
 registry can list this backend, and say what to install, on a machine without
 PyBullet.
 """
@@ -19,14 +19,14 @@ if TYPE_CHECKING:
 
 
 def create(**options: Any) -> "PhysicsBackend":
-    """A :class:`plugins.pybullet_engine.PybulletBackend` with these options.
+    """A :class:`stackcause.plugins.pybullet_engine.PybulletBackend` with these options.
 
     Options: ``timestep_s``, ``solver_iterations``, ``contact_erp``,
     ``solver_residual_threshold``, ``contact_breaking_threshold_m``,
     ``gravity_m_s2``; unknown or out-of-range
     options raise :class:`stackcause.errors.InvalidInput` naming the option.
     """
-    from plugins.pybullet_engine import PybulletBackend
+    from stackcause.plugins.pybullet_engine import PybulletBackend
 
     return PybulletBackend(**options)
 

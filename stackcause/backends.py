@@ -19,7 +19,7 @@ from . import hookspecs
 from .errors import BackendUnavailable, UnknownBackend
 from .physics import PhysicsBackend
 
-BUILTIN_PLUGINS = ("plugins.mujoco_backend", "plugins.pybullet_backend")
+BUILTIN_PLUGINS = ("stackcause.plugins.mujoco_backend", "stackcause.plugins.pybullet_backend")
 
 
 @dataclass(frozen=True)

@@ -199,7 +199,7 @@ def _client(args: argparse.Namespace) -> Iterator[Any]:
         with Client(args.connect, config_file=args.zenoh_config, timeout_s=args.timeout) as client:
             yield client
         return
-    from coordinator.embedded import EmbeddedFarm
+    from stackcause.coordinator.embedded import EmbeddedFarm
 
     backend = args.backend or "mujoco"
     with EmbeddedFarm(workers=args.workers, backend=backend) as farm:
@@ -278,8 +278,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
-    from coordinator.episodes import load_episode
-    from coordinator.explain import format_explanation
+    from stackcause.coordinator.episodes import load_episode
+    from stackcause.coordinator.explain import format_explanation
 
     episode = load_episode(args.episode)  # fail fast on a bad file, before a farm starts
     with _client(args) as client:
@@ -298,7 +298,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
 
 def cmd_place(args: argparse.Namespace) -> int:
-    from coordinator.placement import format_placement
+    from stackcause.coordinator.placement import format_placement
 
     from .tower import load_tower
 
@@ -338,8 +338,8 @@ DEMO_BLOCK = "block.json"
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """The tour on one tower: will it stand, where should the next block go, why did a slip topple it."""
-    from coordinator.explain import format_explanation
-    from coordinator.placement import format_placement
+    from stackcause.coordinator.explain import format_explanation
+    from stackcause.coordinator.placement import format_placement
 
     from .geometry import settle_heights
     from .pictures import explanation_picture, placement_picture, stability_picture
@@ -534,7 +534,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     _catch_stop_signals()
     import zenoh
 
-    from workers.worker import Worker
+    from stackcause.workers.worker import Worker
 
     conf = configfile.load_worker_config(args.config)
     backend = args.backend or conf.backend
@@ -559,7 +559,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     _catch_stop_signals()
     import zenoh
 
-    from coordinator.service import CoordinatorService
+    from stackcause.coordinator.service import CoordinatorService
 
     conf = configfile.load_coordinator_config(args.config, default_backend=args.backend)
     listen = args.listen or conf.listen

@@ -115,9 +115,9 @@ def load_worker_config(path: Path | None) -> WorkerConfig:
 
 
 def load_coordinator_config(path: Path | None, default_backend: str | None = None) -> CoordinatorFileConfig:
-    from coordinator.dispatch import DispatchConfig
-    from coordinator.requests import Limits
-    from coordinator.service import CoordinatorConfig
+    from stackcause.coordinator.dispatch import DispatchConfig
+    from stackcause.coordinator.requests import Limits
+    from stackcause.coordinator.service import CoordinatorConfig
 
     data = _read(path)
     dispatch_data = dict(data.pop("dispatch", {}))

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from coordinator import dispatch as d
-from coordinator.plans import StabilityPlan
-from coordinator.requests import StabilityRequest
+from stackcause.coordinator.plans import StabilityPlan
+from stackcause.coordinator.requests import StabilityRequest
 from stackcause.errors import Busy, NoWorkers
 from stackcause.physics import RolloutOutcomes
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from coordinator import evaluation as ev
-from coordinator.embedded import EmbeddedFarm
+from stackcause.coordinator.embedded import EmbeddedFarm
 from stackcause import statics, stats
 from stackcause.backends import create_backend
 from stackcause.cli import main
@@ -180,7 +180,7 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
             Client(farm.endpoint) as client:
         world = ev.World(engine)
         results = ev.run_evaluation(cfg, client, world, examples=cfg.episodes)
-    assert type(engine).__module__.startswith("plugins.pybullet")
+    assert type(engine).__module__.startswith("stackcause.plugins.pybullet")
     records = results["records"]
     steps = sum(len(ep["steps"]) for eps in records.values() for ep in eps)
     # One world rollout per prediction tower, per drawn initial tower (its settling) and per executed placement.

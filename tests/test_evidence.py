@@ -7,10 +7,10 @@ import random
 import numpy as np
 import pytest
 
-from coordinator.evidence import GivenStanding, StandingEvidence
-from coordinator.local import run_plan
-from coordinator.placement import PlacementPlan, make_placement_plan, parse_placement
-from coordinator.requests import Limits
+from stackcause.coordinator.evidence import GivenStanding, StandingEvidence
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.placement import PlacementPlan, make_placement_plan, parse_placement
+from stackcause.coordinator.requests import Limits
 from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput
 from stackcause.noise import SensorNoise, sample_true_states

@@ -14,10 +14,10 @@ import random
 import numpy as np
 import pytest
 
-from coordinator.episodes import load_episode
-from coordinator.explain import ExplainPlan, parse_explain
-from coordinator.local import run_plan
-from coordinator.requests import Limits
+from stackcause.coordinator.episodes import load_episode
+from stackcause.coordinator.explain import ExplainPlan, parse_explain
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.requests import Limits
 from stackcause import Client
 from stackcause.backends import create_backend
 from stackcause.errors import ContradictoryEvidence, InvalidInput, LimitExceeded
@@ -287,7 +287,7 @@ def test_the_example_episodes_are_valid(examples_dir):
 
 @pytest.mark.farm
 def test_one_and_two_farm_workers_give_the_in_process_answer(backend):
-    from coordinator.embedded import EmbeddedFarm
+    from stackcause.coordinator.embedded import EmbeddedFarm
 
     request = {"episode": DET, **DET_REQUEST}
     reference = run_plan(ExplainPlan(parse_explain(copy.deepcopy(request), Limits())), backend)

@@ -14,10 +14,10 @@ import time
 import msgpack
 import pytest
 
-from coordinator.embedded import EmbeddedFarm
-from coordinator.local import run_plan
-from coordinator.plans import StabilityPlan
-from coordinator.requests import Limits, parse_stability
+from stackcause.coordinator.embedded import EmbeddedFarm
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.plans import StabilityPlan
+from stackcause.coordinator.requests import Limits, parse_stability
 from stackcause import Client
 from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput, LimitExceeded, MalformedPayload, NoWorkers, QueryTimeout, UnknownQuery
@@ -278,8 +278,8 @@ def _wait_until(cond, timeout: float = 30.0) -> None:
 
 
 def test_a_frozen_worker_times_out_its_jobs_are_redispatched_and_late_results_ignored():
-    from coordinator.dispatch import DispatchConfig
-    from coordinator.service import CoordinatorConfig
+    from stackcause.coordinator.dispatch import DispatchConfig
+    from stackcause.coordinator.service import CoordinatorConfig
 
     request = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "samples": 600, "seed": 9,
                "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
@@ -323,7 +323,7 @@ def test_embedded_workers_do_not_outlive_a_killed_farm(tmp_path):
     script = tmp_path / "farm.py"
     script.write_text(
         "import sys, time\n"
-        "from coordinator.embedded import EmbeddedFarm\n"
+        "from stackcause.coordinator.embedded import EmbeddedFarm\n"
         "with EmbeddedFarm(workers=1) as f:\n"
         "    print(f.processes[0].pid, flush=True)\n"
         "    time.sleep(120)\n"

@@ -19,9 +19,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.embedded import EmbeddedFarm
-from coordinator.service import CoordinatorConfig
-from coordinator.dispatch import DispatchConfig
+from stackcause.coordinator.embedded import EmbeddedFarm
+from stackcause.coordinator.service import CoordinatorConfig
+from stackcause.coordinator.dispatch import DispatchConfig
 from stackcause import Client, protocol
 from stackcause.errors import Busy
 
@@ -88,7 +88,7 @@ hostile_values = st.one_of(
 
 def locally_valid(request) -> bool:
     """A few mutations leave a valid request (seed 0, a new name, friction 0): those are not hostile."""
-    from coordinator.requests import Limits, parse_stability
+    from stackcause.coordinator.requests import Limits, parse_stability
     from stackcause.errors import StackcauseError
 
     try:

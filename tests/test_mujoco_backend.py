@@ -18,7 +18,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-import plugins.mujoco_backend as mujoco_plugin  # noqa: E402
+import stackcause.plugins.mujoco_backend as mujoco_plugin  # noqa: E402
 from stackcause import hookspecs  # noqa: E402
 from stackcause.backends import BackendRegistry, make_registry  # noqa: E402
 from stackcause.errors import InvalidInput, SimulationFailed  # noqa: E402
@@ -60,7 +60,7 @@ def test_default_registry_finds_mujoco():
     try:
         registry = backends.default_registry()
     except ModuleNotFoundError as exc:  # another built-in plugin not written yet
-        if exc.name and exc.name.startswith("plugins.") and exc.name != "plugins.mujoco_backend":
+        if exc.name and exc.name.startswith("stackcause.plugins.") and exc.name != "stackcause.plugins.mujoco_backend":
             pytest.skip(f"built-in plugin {exc.name} is missing, so the default registry cannot load")
         raise
     assert "mujoco" in registry.names()
@@ -88,7 +88,7 @@ def test_registry_creates_a_working_backend_with_options():
 
 
 def test_plugin_module_does_not_import_mujoco():
-    code = "import sys, plugins.mujoco_backend; print('mujoco' in sys.modules)"
+    code = "import sys, stackcause.plugins.mujoco_backend; print('mujoco' in sys.modules)"
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
@@ -231,7 +231,7 @@ def test_outcomes_are_identical_in_a_fresh_process(backend, mixed_batch, tmp_pat
     code = (
         "import sys, numpy as np\n"
         "sys.path.insert(0, sys.argv[1])\n"
-        "from plugins.mujoco_engine import MujocoBackend\n"
+        "from stackcause.plugins.mujoco_engine import MujocoBackend\n"
         "from stackcause.physics import BlockBody, Scene, SimSettings\n"
         "scene = Scene(tuple(BlockBody(f'cube{i}', (0.05, 0.05, 0.05), 0.1, 0.5) for i in range(5)))\n"
         "out = MujocoBackend().simulate(scene, np.load(sys.argv[2]), SimSettings(record_final_poses=True))\n"

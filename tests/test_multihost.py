@@ -31,9 +31,9 @@ from typing import Any, Iterator
 
 import pytest
 
-from coordinator.local import run_plan
-from coordinator.queries import PLANNERS
-from coordinator.requests import Limits
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.queries import PLANNERS
+from stackcause.coordinator.requests import Limits
 from stackcause.backends import create_backend
 
 from .towers import column

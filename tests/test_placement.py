@@ -12,11 +12,11 @@ import random
 import numpy as np
 import pytest
 
-from coordinator.local import run_plan
-from coordinator.lattice import in_hull, in_shadow, lattice_hull
-from coordinator.placement import PlacementPlan, parse_placement
-from coordinator.stopping import clopper_pearson, judge
-from coordinator.requests import Limits
+from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.lattice import in_hull, in_shadow, lattice_hull
+from stackcause.coordinator.placement import PlacementPlan, parse_placement
+from stackcause.coordinator.stopping import clopper_pearson, judge
+from stackcause.coordinator.requests import Limits
 from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput, LimitExceeded
 from stackcause.physics import RolloutOutcomes
@@ -273,7 +273,7 @@ def test_block_too_large_says_the_limit():
 
 @pytest.mark.farm
 def test_farm_one_and_two_workers_give_the_identical_answer():
-    from coordinator.embedded import EmbeddedFarm
+    from stackcause.coordinator.embedded import EmbeddedFarm
     from stackcause import Client
 
     req = request(column([0.0, 0.006]), grid=3, samples_per_candidate=20)

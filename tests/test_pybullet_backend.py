@@ -18,7 +18,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-import plugins.pybullet_backend as pybullet_plugin  # noqa: E402
+import stackcause.plugins.pybullet_backend as pybullet_plugin  # noqa: E402
 from stackcause import hookspecs  # noqa: E402
 from stackcause.backends import BackendRegistry, make_registry  # noqa: E402
 from stackcause.errors import InvalidInput, SimulationFailed  # noqa: E402
@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def backend():
-    from plugins.pybullet_engine import PybulletBackend
+    from stackcause.plugins.pybullet_engine import PybulletBackend
 
     with PybulletBackend() as b:
         yield b
@@ -57,7 +57,7 @@ def test_default_registry_finds_pybullet():
     try:
         registry = backends.default_registry()
     except ModuleNotFoundError as exc:  # another built-in plugin not written yet
-        if exc.name and exc.name.startswith("plugins.") and exc.name != "plugins.pybullet_backend":
+        if exc.name and exc.name.startswith("stackcause.plugins.") and exc.name != "stackcause.plugins.pybullet_backend":
             pytest.skip(f"built-in plugin {exc.name} is missing, so the default registry cannot load")
         raise
     assert "pybullet" in registry.names()
@@ -84,7 +84,7 @@ def test_registry_creates_a_working_backend():
 
 
 def test_plugin_module_does_not_import_pybullet():
-    code = "import sys, plugins.pybullet_backend; print('pybullet' in sys.modules)"
+    code = "import sys, stackcause.plugins.pybullet_backend; print('pybullet' in sys.modules)"
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
@@ -122,7 +122,7 @@ def test_invalid_options_name_the_option(options, option):
 
 
 def test_valid_options_are_used():
-    from plugins.pybullet_engine import PybulletBackend
+    from stackcause.plugins.pybullet_engine import PybulletBackend
 
     with PybulletBackend(timestep_s=0.0025, solver_iterations=80) as b:
         info = b.describe()
@@ -159,7 +159,7 @@ def test_empty_batch_gives_empty_outcomes(backend):
 
 
 def test_outcomes_do_not_depend_on_batch_split_order_or_history(backend):
-    from plugins.pybullet_engine import PybulletBackend
+    from stackcause.plugins.pybullet_engine import PybulletBackend
 
     scene = cube_scene(5)
     poses = noisy_poses(scene, 8, sd_m=0.012, seed=3)  # a mix of standing and falling towers
@@ -193,7 +193,7 @@ def test_outcomes_are_identical_in_a_fresh_process(backend, tmp_path):
     code = (
         "import sys, numpy as np\n"
         "sys.path.insert(0, sys.argv[1])\n"
-        "from plugins.pybullet_engine import PybulletBackend\n"
+        "from stackcause.plugins.pybullet_engine import PybulletBackend\n"
         "from stackcause.physics import BlockBody, Scene, SimSettings\n"
         "scene = Scene(tuple(BlockBody(f'cube{i}', (0.05, 0.05, 0.05), 0.1, 0.5) for i in range(4)))\n"
         "out = PybulletBackend().simulate(scene, np.load(sys.argv[2]), SimSettings(record_final_poses=True))\n"
