@@ -425,7 +425,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import dataclasses
     import math
 
-    from coordinator import evaluation as ev
+    from stackcause.coordinator import evaluation as ev
 
     from .backends import create_backend
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from coordinator import dispatch as d
+from stackcause.coordinator import dispatch as d
 from stackcause.coordinator.plans import StabilityPlan
 from stackcause.coordinator.requests import StabilityRequest
 from stackcause.errors import Busy, NoWorkers

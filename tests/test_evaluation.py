@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from coordinator import evaluation as ev
+from stackcause.coordinator import evaluation as ev
 from stackcause.coordinator.embedded import EmbeddedFarm
 from stackcause import statics, stats
 from stackcause.backends import create_backend
