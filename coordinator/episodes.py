@@ -15,14 +15,16 @@ from typing import Any
 import numpy as np
 
 from stackcause import geometry
+from stackcause.conditioning import ConditionedTower
 from stackcause.errors import InvalidInput, LimitExceeded
 from stackcause.noise import ActuationNoise, SensorNoise
 from stackcause.tower import Block, Tower, parse_block
 
-from .requests import Limits, check_fields, float_field, tower_field
+from .requests import Limits, check_fields, float_field, observation_field
 
 OUTCOMES = ("fell", "stood")
-_EPISODE_FIELDS = {"v", "name", "description", "tower", "sensor_noise", "actuation_noise", "block", "action", "outcome", "evidence"}
+_EPISODE_FIELDS = {"v", "name", "description", "tower", "sensor_noise", "actuation_noise", "block", "action", "outcome", "evidence",
+                   "conditioning"}
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class Episode:
     release: ReleaseEvidence | None = None
     final_poses: FinalPoseEvidence | None = None
     name: str = ""
+    observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
 
     @property
     def fell(self) -> bool:
@@ -73,7 +76,8 @@ def parse_episode(data: Any, limits: Limits, where: str = "episode") -> Episode:
         raise InvalidInput("must be an episode object", field=where)
     try:
         data = check_fields(data, _EPISODE_FIELDS, {"tower", "block", "action", "outcome"}, where)
-        tower = tower_field(data, limits)
+        observation = observation_field(data, limits)
+        tower = observation.tower
         if tower.n_blocks + 1 > limits.max_blocks:
             raise LimitExceeded(f"with the placed block the world has {tower.n_blocks + 1} blocks; the limit is "
                                 f"{limits.max_blocks}", field="tower.blocks", limit=limits.max_blocks)
@@ -104,7 +108,7 @@ def parse_episode(data: Any, limits: Limits, where: str = "episode") -> Episode:
             raise InvalidInput("must be a string", field="name")
     except InvalidInput as exc:
         raise named(exc) from None
-    episode = Episode(tower, sensor, actuation, block, action, outcome, release, final, name)
+    episode = Episode(tower, sensor, actuation, block, action, outcome, release, final, name, observation)
     _check_command_on_tower(episode, where)
     return episode
 

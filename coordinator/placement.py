@@ -55,6 +55,7 @@ import numpy as np
 
 from stackcause import geometry, stats
 from stackcause.errors import InvalidInput, LimitExceeded
+from stackcause.conditioning import ConditionedTower
 from stackcause.noise import ACTUATION_STREAM, ActuationNoise, SensorNoise, sample_true_states
 from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_block
@@ -70,7 +71,7 @@ from .requests import (
     float_field,
     int_field,
     settings_field,
-    tower_field,
+    observation_field,
 )
 from .stopping import clopper_pearson, judge, looks_for
 
@@ -105,6 +106,7 @@ class PlacementRequest:
     settings: SimSettings = field(default_factory=SimSettings)
     candidates: tuple[tuple[float, float], ...] | None = None  # explicit (u, v) in the support frame, instead of the grid
     given_standing: bool = True  # condition the belief on the observed tower standing (coordinator/evidence.py)
+    observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
 
 
 MAX_CANDIDATES = 256
@@ -112,13 +114,15 @@ MAX_CANDIDATES = 256
 PLACEMENT_FIELDS = {
     "v", "tower", "block", "support", "grid", "candidates", "yaws", "threshold", "samples_per_candidate", "strategy",
     "exhaustive", "impute", "alpha", "seed", "sensor_noise", "actuation_noise", "backend", "settings", "given_standing",
+    "conditioning",
 }
 
 
 def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
     """Validate a placement request; errors name the field and the limit."""
     data = check_fields(data, PLACEMENT_FIELDS, {"tower", "block"})
-    tower = tower_field(data, limits)
+    observation = observation_field(data, limits)
+    tower = observation.tower
     block = parse_block(data.get("block"), field="block", require_position=False)
     if "name" not in (data.get("block") or {}):
         block = Block("placed", block.size_m, block.mass_kg, block.position_m, block.orientation_xyzw, block.friction)
@@ -164,6 +168,7 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
         raise InvalidInput("must be a boolean", field="given_standing")
     request = PlacementRequest(
         tower=tower,
+        observation=observation,
         block=block,
         support=support,
         grid=int_field(data, "grid", DEFAULT_GRID, 1, limits.max_grid, limit_name="max_grid"),

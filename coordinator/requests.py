@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from stackcause.conditioning import ConditionedTower, Tolerances, condition_observation
 from stackcause.errors import InvalidInput, LimitExceeded
 from stackcause.noise import SensorNoise
 from stackcause.physics import SimSettings
@@ -50,6 +51,7 @@ class StabilityRequest:
     sensor_noise: SensorNoise = field(default_factory=SensorNoise)
     backend: str | None = None
     settings: SimSettings = field(default_factory=SimSettings)
+    observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
 
 
 def check_fields(data: Any, allowed: set[str], required: set[str], where: str = "") -> dict[str, Any]:
@@ -111,15 +113,24 @@ def backend_field(data: dict[str, Any]) -> str | None:
     return value
 
 
-def tower_field(data: dict[str, Any], limits: Limits, name: str = "tower") -> Tower:
-    tower = parse_tower(data.get(name), field=name)
-    if tower.n_blocks > limits.max_blocks:
+def observation_field(data: dict[str, Any], limits: Limits, name: str = "tower") -> ConditionedTower:
+    """The observed tower ``data[name]``, checked, counted, then conditioned
+    (:func:`stackcause.conditioning.condition_observation`) with the request's
+    ``conditioning`` tolerances."""
+    raw = data.get(name)
+    blocks = raw.get("blocks") if isinstance(raw, dict) else None
+    if isinstance(blocks, list) and len(blocks) > limits.max_blocks:  # before any geometry
         raise LimitExceeded(
-            f"has {tower.n_blocks} blocks; the configured limit is {limits.max_blocks}",
+            f"has {len(blocks)} blocks; the configured limit is {limits.max_blocks}",
             field=f"{name}.blocks",
             limit=limits.max_blocks,
         )
-    return tower
+    tower = parse_tower(raw, field=name, check_physics=False)
+    return condition_observation(tower, Tolerances.from_dict(data.get("conditioning")), field=f"{name}.blocks")
+
+
+def tower_field(data: dict[str, Any], limits: Limits, name: str = "tower") -> Tower:
+    return observation_field(data, limits, name).tower
 
 
 def settings_field(data: dict[str, Any]) -> SimSettings:
@@ -130,9 +141,13 @@ def settings_field(data: dict[str, Any]) -> SimSettings:
 
 
 def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
-    data = check_fields(data, {"v", "tower", "samples", "seed", "sensor_noise", "backend", "settings"}, {"tower"})
+    data = check_fields(
+        data, {"v", "tower", "conditioning", "samples", "seed", "sensor_noise", "backend", "settings"}, {"tower"}
+    )
+    observation = observation_field(data, limits)
     return StabilityRequest(
-        tower=tower_field(data, limits),
+        tower=observation.tower,
+        observation=observation,
         samples=int_field(data, "samples", 200, 1, limits.max_samples, limit_name="max_samples"),
         seed=int_field(data, "seed", 0, 0, MAX_SEED),
         sensor_noise=SensorNoise.from_dict(data.get("sensor_noise"), "sensor_noise"),

@@ -242,5 +242,5 @@ def _tower_dict(tower: Tower | dict[str, Any] | str | Path) -> dict[str, Any]:
     if isinstance(tower, Tower):
         return tower.to_dict()
     if isinstance(tower, (str, Path)):
-        return load_tower(tower).to_dict()
+        return load_tower(tower, check_physics=False).to_dict()  # the coordinator conditions it and says how
     return tower

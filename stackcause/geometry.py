@@ -122,13 +122,36 @@ def footprint_overlap_depth(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: 
     return depth
 
 
-def settle_heights(sizes: np.ndarray, poses: np.ndarray) -> np.ndarray:
+def same_level(sizes: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """``(n, n)`` bool: which pairs of blocks of one tower ``(n, 7)`` stand side by side on one level.
+
+    Two blocks are on one level when their vertical extents overlap by more than half the lower of
+    the two (a block resting on another shares at most the few millimetres of perception error with
+    it). Such pairs never carry each other; :func:`settle_heights` keeps them apart sideways instead.
+    """
+    sizes = np.asarray(sizes, dtype=float)
+    poses = np.asarray(poses, dtype=float)
+    hz = half_height(sizes, poses[:, 3:7])
+    bottom, top = poses[:, 2] - hz, poses[:, 2] + hz
+    shared = np.minimum(top[:, None], top[None, :]) - np.maximum(bottom[:, None], bottom[None, :])
+    beside = shared > 0.5 * np.minimum(2 * hz[:, None], 2 * hz[None, :])
+    np.fill_diagonal(beside, False)
+    return beside
+
+
+def settle_heights(sizes: np.ndarray, poses: np.ndarray, beside: np.ndarray | None = None) -> np.ndarray:
     """Drop every block onto whatever supports it, bottom to top.
 
     ``sizes`` is ``(n, 3)``; ``poses`` is ``(N, n, 7)`` (or ``(n, 7)``). Block i
     comes to rest on the highest top face among the blocks listed before it
     whose footprint overlaps its own, or on the table. x, y and orientation are
     kept; z is recomputed from the rotated vertical extent. Returns new poses.
+
+    ``beside`` (``(n, n)`` bool, :func:`same_level` of the tower the poses were
+    drawn around) names pairs of side-by-side blocks: they never carry each
+    other, and where their footprints overlap (sensor noise drawn towards each
+    other) the later-listed block is moved sideways, along the shallowest
+    separating axis, until the two just touch. Without it every overlap carries.
     """
     poses = np.array(poses, dtype=float, copy=True)
     single = poses.ndim == 2
@@ -142,13 +165,49 @@ def settle_heights(sizes: np.ndarray, poses: np.ndarray) -> np.ndarray:
     xy = poses[..., :2]
     top = np.zeros(poses.shape[:2])
     for i in range(n):
+        if beside is not None:
+            for _ in range(4):  # a few passes for chains of neighbours
+                moved = False
+                for j in np.flatnonzero(beside[i, :i]):
+                    depth, direction = separation(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
+                    push = depth > OVERLAP_EPS_M
+                    if np.any(push):
+                        xy[push, i] += direction[push] * depth[push, None]
+                        moved = True
+                if not moved:
+                    break
         base = np.zeros(poses.shape[0])
         for j in range(i):
+            if beside is not None and beside[i, j]:
+                continue
             depth = footprint_overlap_depth(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
             base = np.where(depth > OVERLAP_EPS_M, np.maximum(base, top[:, j]), base)
         poses[:, i, 2] = base + hz[:, i]
         top[:, i] = base + 2 * hz[:, i]
     return poses[0] if single else poses
+
+
+def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shallowest separating-axis overlap of footprints 1 and 2 (batched, like
+    :func:`footprint_overlap_depth`), and the unit xy direction ``(..., 2)`` that
+    moves footprint 1 out of footprint 2 by that much."""
+    d = np.asarray(c1, dtype=float) - np.asarray(c2, dtype=float)
+    depth = np.full(d.shape[:-1], np.inf)
+    direction = np.zeros(d.shape)
+    direction[..., 0] = 1.0
+    for axes in (a1, a2):
+        for k in range(2):
+            axis = axes[..., k, :]
+            norm = np.linalg.norm(axis, axis=-1)
+            u = axis / np.where(norm > 0, norm, 1.0)[..., None]
+            r1 = np.abs(np.sum(a1[..., 0, :] * u, -1)) + np.abs(np.sum(a1[..., 1, :] * u, -1))
+            r2 = np.abs(np.sum(a2[..., 0, :] * u, -1)) + np.abs(np.sum(a2[..., 1, :] * u, -1))
+            along = np.sum(d * u, -1)
+            overlap = r1 + r2 - np.abs(along)
+            better = (overlap < depth) & (norm > 0)
+            depth = np.where(better, overlap, depth)
+            direction = np.where(better[..., None], np.where((along >= 0)[..., None], u, -u), direction)
+    return depth, direction
 
 
 def polygon_clip(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:

@@ -138,11 +138,16 @@ def sample_true_states(
     """Samples of the hidden true tower S0 given the observation z0.
 
     Returns ``(N, n, 7)`` poses, each block settled onto its support so that the
-    sampled state is physically valid (no interpenetration, no drop).
+    sampled state is physically valid (no interpenetration, no drop). Blocks that
+    stand side by side in the observation stay side by side: noise that would
+    push one into the other leaves them touching (:func:`geometry.settle_heights`
+    with the observation's :func:`geometry.same_level` pairs), the nearest valid
+    state, so the belief is the Gaussian of Ws projected onto towers that can exist.
     """
     idx = np.asarray(sample_indices)
     observed = np.asarray(observed_poses, dtype=float)
     poses = np.broadcast_to(observed, (len(idx),) + observed.shape)
     if not sensor.is_zero:
         poses = perturb_poses(poses, sensor.draw(seed, SENSOR_STREAM, idx, observed.shape[0]))
-    return geometry.settle_heights(sizes, poses)
+    beside = geometry.same_level(sizes, observed)
+    return geometry.settle_heights(sizes, poses, beside if beside.any() else None)

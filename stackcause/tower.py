@@ -14,9 +14,10 @@ that must leave the block lying on one of its faces; ``friction`` the sliding
 friction coefficient (default 0.5).
 
 :func:`parse_tower` checks the structure (every error names the field) and then
-the physics: no block may interpenetrate another or float above its support by
-more than :data:`CONTACT_TOLERANCE_M`, and every block rests on the table or on
-blocks listed before it.
+the physics: the tower is *conditioned* (:mod:`stackcause.conditioning`): a tower
+as perception reports it, with small tilts, gaps and interpenetrations, becomes
+the nearest tower of flat-lying blocks resting exactly on the table or on blocks
+listed before them; errors beyond the tolerances name the block and the amount.
 """
 
 from __future__ import annotations
@@ -33,11 +34,9 @@ from . import geometry
 from .errors import InvalidTower
 from .physics import BlockBody, Scene
 
-CONTACT_TOLERANCE_M = 1.5e-3
-"""How far a block may float above, or sink into, its support in a tower file."""
-
 FLAT_TOLERANCE_DEG = 2.0
-"""How far from lying flat on a face a block's orientation may be."""
+"""How far from lying flat on a face a commanded block's orientation may be (a placed block's,
+which is not observed; observed blocks are laid flat within :class:`stackcause.conditioning.Tolerances`)."""
 
 DEFAULT_FRICTION = 0.5
 MAX_BLOCKS = 64
@@ -129,8 +128,11 @@ class Tower:
         return float(np.max(self.poses[:, 2] + hz))
 
 
-def load_tower(path: str | Path) -> Tower:
-    """Read and validate a tower file; errors name the file and the field."""
+def load_tower(path: str | Path, *, check_physics: bool = True, tolerances: Any = None) -> Tower:
+    """Read and validate a tower file; errors name the file and the field.
+
+    With ``check_physics`` the tower is conditioned (:func:`parse_tower`); without, it is the
+    observation as written, checked for structure only."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -140,11 +142,15 @@ def load_tower(path: str | Path) -> Tower:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InvalidTower(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="file") from None
-    return parse_tower(data)
+    return parse_tower(data, check_physics=check_physics, tolerances=tolerances)
 
 
-def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True) -> Tower:
-    """Validate a decoded tower object and build a :class:`Tower`."""
+def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True, tolerances: Any = None) -> Tower:
+    """Validate a decoded tower object and build a :class:`Tower`.
+
+    With ``check_physics`` the result is the conditioned tower
+    (:func:`stackcause.conditioning.condition_observation` with ``tolerances``, a
+    :class:`~stackcause.conditioning.Tolerances`); raises beyond the tolerances."""
     if not isinstance(data, dict):
         raise InvalidTower(f"must be an object with a 'blocks' list, got {_type_name(data)}", field=field)
     extra = sorted(set(data) - _TOWER_FIELDS)
@@ -168,7 +174,9 @@ def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True) 
             raise InvalidTower(f"duplicate block name {name!r}", field=f"{field}.blocks[{i}].name")
     tower = Tower(blocks)
     if check_physics:
-        check_resting(tower, field=f"{field}.blocks")
+        from .conditioning import condition_observation
+
+        tower = condition_observation(tower, tolerances, field=f"{field}.blocks").tower
     return tower
 
 
@@ -210,7 +218,7 @@ def parse_block(data: Any, *, field: str = "block", require_position: bool = Tru
             raise InvalidTower(f"must be a unit quaternion [x, y, z, w], norm is {norm:.4g}", field=f"{field}.orientation")
         q = q / norm
         tilt = math.degrees(float(geometry.tilt_from_vertical_rad(q)))
-        if tilt > FLAT_TOLERANCE_DEG:
+        if not require_position and tilt > FLAT_TOLERANCE_DEG:
             raise InvalidTower(
                 f"the block must lie on one of its faces; it is tilted {tilt:.1f} degrees",
                 field=f"{field}.orientation",
@@ -225,60 +233,6 @@ def parse_block(data: Any, *, field: str = "block", require_position: bool = Tru
                 f"must be within [0, {MAX_FRICTION}], got {friction}", field=f"{field}.friction", limit=[0, MAX_FRICTION]
             )
     return Block(name, size, mass, position, orientation, friction)  # type: ignore[arg-type]
-
-
-def check_resting(tower: Tower, *, field: str = "blocks", tolerance_m: float = CONTACT_TOLERANCE_M) -> None:
-    """Every block rests on the table or on earlier blocks, none intersect."""
-    sizes, poses = tower.sizes, tower.poses
-    q = poses[:, 3:7]
-    hz = geometry.half_height(sizes, q)
-    axes = geometry.footprint_axes(sizes, q)
-    bottom = poses[:, 2] - hz
-    top = poses[:, 2] + hz
-    n = tower.n_blocks
-    for i in range(n):
-        name = tower.blocks[i].name
-        if bottom[i] < -tolerance_m:
-            raise InvalidTower(
-                f"block {name!r} goes {(-bottom[i]) * 1000:.1f} mm below the table top (z = 0)",
-                field=f"{field}[{i}].position",
-                limit=tolerance_m,
-            )
-        support = 0.0
-        for j in range(n):
-            if j == i:
-                continue
-            depth = float(geometry.footprint_overlap_depth(poses[i, :2], axes[i], poses[j, :2], axes[j]))
-            if depth <= geometry.OVERLAP_EPS_M:
-                continue
-            vertical = min(top[i], top[j]) - max(bottom[i], bottom[j])
-            if vertical > tolerance_m:
-                raise InvalidTower(
-                    f"block {name!r} interpenetrates block {tower.blocks[j].name!r} by {vertical * 1000:.1f} mm",
-                    field=f"{field}[{i}].position",
-                    limit=tolerance_m,
-                )
-            if top[j] <= bottom[i] + tolerance_m:
-                if j > i:
-                    raise InvalidTower(
-                        f"block {name!r} rests on {tower.blocks[j].name!r}, which is listed after it; "
-                        "list blocks bottom to top",
-                        field=f"{field}[{i}]",
-                    )
-                support = max(support, float(top[j]))
-        gap = bottom[i] - support
-        if gap > tolerance_m:
-            what = "the table" if support == 0.0 else "the block below it"
-            if support == 0.0 and bottom[i] > tolerance_m:
-                raise InvalidTower(
-                    f"block {name!r} rests on nothing: no block is under its footprint and it is "
-                    f"{bottom[i] * 1000:.1f} mm above the table",
-                    field=f"{field}[{i}].position",
-                    limit=tolerance_m,
-                )
-            raise InvalidTower(
-                f"block {name!r} floats {gap * 1000:.1f} mm above {what}", field=f"{field}[{i}].position", limit=tolerance_m
-            )
 
 
 def _type_name(value: Any) -> str:

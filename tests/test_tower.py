@@ -63,14 +63,20 @@ def test_structural_errors_name_the_field(data, field, words):
     assert words in info.value.message
 
 
-def test_interpenetrating_blocks_are_rejected():
-    with pytest.raises(InvalidTower, match="interpenetrates"):
+def test_blocks_sunk_into_their_support_beyond_the_tolerance_are_rejected():
+    with pytest.raises(InvalidTower, match="sinks 15.0 mm into 'a'") as info:
         parse_tower({"blocks": [block(), block(name="b", position=[0.01, 0, 0.06])]})
+    assert info.value.field == "tower.blocks[1].position" and info.value.details["limit"] == 0.01
 
 
-def test_floating_block_is_rejected():
-    with pytest.raises(InvalidTower, match="floats 5.0 mm"):
-        parse_tower({"blocks": [block(), block(name="b", position=[0, 0, 0.08])]})
+def test_block_floating_beyond_the_tolerance_is_rejected():
+    with pytest.raises(InvalidTower, match="floats 15.0 mm above 'a'"):
+        parse_tower({"blocks": [block(), block(name="b", position=[0, 0, 0.09])]})
+
+
+def test_a_block_floating_within_the_tolerance_is_seated_on_its_support():
+    t = parse_tower({"blocks": [block(), block(name="b", position=[0, 0, 0.08])]})
+    assert t.poses[1, 2] == pytest.approx(0.075)
 
 
 def test_block_resting_on_nothing_is_rejected():
@@ -78,9 +84,9 @@ def test_block_resting_on_nothing_is_rejected():
         parse_tower({"blocks": [block(), block(name="b", position=[0.2, 0, 0.075])]})
 
 
-def test_block_below_table_is_rejected():
-    with pytest.raises(InvalidTower, match="below the table"):
-        parse_tower({"blocks": [block(position=[0, 0, 0.02])]})
+def test_block_sunk_into_the_table_beyond_the_tolerance_is_rejected():
+    with pytest.raises(InvalidTower, match="sinks 15.0 mm into the table"):
+        parse_tower({"blocks": [block(position=[0, 0, 0.01])]})
 
 
 def test_blocks_must_be_listed_bottom_to_top():
