@@ -18,7 +18,7 @@ accuracy and Brier are comparable):
   query over the grid;
 - ``centre``: the centre of the top face;
 - ``com``: the static centre-of-mass correction: the position on the top face
-  that maximises the smallest static margin (:mod:`stackcause.statics`) of the
+  that maximises the smallest static margin (:mod:`stackcause.equilibrium`) of the
   believed tower with the block added, i.e. the combined COM above every
   interface as central as possible;
 - ``random``: a uniformly random position of the block's centre on the top face.
@@ -50,7 +50,8 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from stackcause import geometry, statics, stats
+from stackcause import equilibrium, geometry, stats
+from stackcause.conditioning import MAX_POSITION_TOLERANCE_M, MAX_TILT_TOLERANCE_DEG, Tolerances, condition_observation
 from stackcause.noise import ActuationNoise, SensorNoise, uniforms
 from stackcause.physics import BlockBody, PhysicsBackend, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_tower
@@ -92,7 +93,7 @@ class EvalConfig:
     offset_m: float = 0.006  # initial towers: each block's x, y offset from the one below, uniform in +-offset
     yaw_offset_rad: float = 0.05
     # near-limit initial towers: the drawn offsets are scaled so that the tower's static margin
-    # (:func:`stackcause.statics.static_margin`) is uniform in lo..hi metres; None: offsets as drawn
+    # (:func:`stackcause.equilibrium.static_margin`) is uniform in lo..hi metres; None: offsets as drawn
     margin_m: tuple[float, float] | None = None
     given_standing: bool = True  # the model's belief is conditioned on the observed tower standing
     # Stability prediction (the paper's accuracy figure): towers of ``blocks`` whose static margin is uniform in
@@ -218,7 +219,7 @@ def _scale_to_margin(build: Callable[[float], Tower], target: float, iterations:
         bottoms, tops = tower.poses[:, 2] - half, tower.poses[:, 2] + half
         if np.any(np.abs(bottoms[1:] - tops[:-1]) > 1e-9):
             return -np.inf  # offsets so large a block missed the one below: past every limit
-        m = statics.static_margin(tower)
+        m = equilibrium.static_margin(tower)
         return -np.inf if m is None else float(m)
 
     lo, hi = 0.0, 1.0
@@ -300,7 +301,7 @@ def _frame_xy(g: CandidateGrid, uv: np.ndarray) -> np.ndarray:
 def com_margins(observed: Tower, block: Block, uv: np.ndarray) -> np.ndarray:
     """The static margin (smallest over interfaces) of the believed tower with the block at each (u, v).
 
-    Equal to :func:`stackcause.statics.static_margin` of the tower with the block added, aligned with the
+    Equal to :func:`stackcause.equilibrium.static_margin` of the tower with the block added, aligned with the
     support and resting on its top face, but vectorised: the interfaces below the support keep their contact
     regions and only their load's COM moves (the new block's mass at p); the new block's own margin is the
     distance of p inside its footprint's overlap with the top face. Towers with bridges: -inf.
@@ -308,7 +309,7 @@ def com_margins(observed: Tower, block: Block, uv: np.ndarray) -> np.ndarray:
     g = support_grid(observed, block)
     uv = np.atleast_2d(np.asarray(uv, dtype=float))
     p = _frame_xy(g, uv)
-    sup = statics.supports(observed)
+    sup = equilibrium.supports(observed)
     if any(len(s) != 1 for s in sup):
         return np.full(len(uv), -np.inf)
     poses, sizes, masses = observed.poses, observed.sizes, observed.masses
@@ -524,24 +525,22 @@ class World:
         return bool(out.fell[0]), out.final_poses[0], float(out.max_displacement_m[0])
 
 
-def at_rest(tower: Tower) -> Tower:
-    """The tower as rigid blocks at rest: each block laid flat (x, y and yaw kept) and settled onto its supports.
+# A world's standing tower is real: every block within the fall thresholds, however far it moved.
+WORLD_HAND_ON = Tolerances(tilt_deg=MAX_TILT_TOLERANCE_DEG, position_m=MAX_POSITION_TOLERANCE_M)
 
-    A world rollout's final poses carry its contact solver's residue: micro-tilts of ~0.01 deg and
-    interpenetrations of a few um. Carried into the next step as the true state, they are not physics
-    but numerics, and the MuJoCo backend turns them into falls: a tower with 4 mm static margin, every
-    block tilted 0.003 deg, topples when a block is added (docs/evaluation.md). The world's answer to a
-    step is where the blocks went and whether the tower fell; the state it hands on is that, at rest.
-    """
-    poses = tower.poses.copy()
-    poses[:, 3:7] = geometry.yaw_quat(yaw_of(poses[:, 3:7]))
-    return tower.with_poses(geometry.settle_heights(tower.sizes, poses))
+
+def handed_on(tower: Tower) -> Tower:
+    """The world's tower as the robot will observe it next: the final poses of a world rollout through
+    observation conditioning (:func:`stackcause.conditioning.condition_observation`), like every
+    observed tower: the contact solver's residue (micro-tilts, micron interpenetrations) laid flat and
+    re-seated, x, y and yaw kept."""
+    return condition_observation(tower, WORLD_HAND_ON).tower
 
 
 def settle_in_world(world: World, episode: Episode) -> Tower | None:
     """The drawn initial tower after one world rollout (where its blocks came to rest); None if it fell."""
     fell, final, _ = world.run(episode.initial, episode.initial.poses)
-    return None if fell else at_rest(episode.initial.with_poses(final))
+    return None if fell else handed_on(episode.initial.with_poses(final))
 
 
 def decide(cfg: EvalConfig, model: Model, strategy: str, observed: Tower, block: Block, e: int, t: int) -> dict[str, Any]:
@@ -607,7 +606,7 @@ def run_episode(cfg: EvalConfig, model: Model, world: World, strategy: str, epis
         if not stood:
             completed = False
             break
-        true_tower = at_rest(true_tower.with_block(block).with_poses(final))
+        true_tower = handed_on(true_tower.with_block(block).with_poses(final))
     return {"episode": episode.index, "strategy": strategy, "initial_blocks": start.n_blocks,
             "completed": completed, "placed": sum(s["stood"] for s in steps), "steps": steps}
 
@@ -624,11 +623,11 @@ def run_predictions(cfg: EvalConfig, model: Model, world: World,
         answer = model.stability(observed, samples=cfg.predict_samples, sensor_sigma_m=cfg.sensor_sigma_m,
                                  seed=int(_u(cfg, PREDICT_QUERY_STREAM, i, 1)[0] * (MAX_SEED - 1)),
                                  backend=cfg.model_backend)
-        observed_margin = statics.static_margin(observed)
+        observed_margin = equilibrium.static_margin(observed)
         out.append({
             "tower": i,
             "blocks": tower.n_blocks,
-            "static_margin_m": statics.static_margin(tower),
+            "static_margin_m": equilibrium.static_margin(tower),
             "observed_static_margin_m": observed_margin,
             "static_rule_stands": observed_margin is not None and observed_margin > 0,
             "p_stable": float(answer["p_stable"]),

@@ -41,7 +41,7 @@ def column(scene: Scene, xy: np.ndarray | list[tuple[float, float]] | None = Non
 def com_margin_m(scene: Scene, xy: np.ndarray) -> float:
     """Signed static margin of an axis-aligned column (negative: it must fall).
 
-    Written out here on purpose, apart from stackcause.statics, so the engines are checked against an
+    Written out here on purpose, apart from stackcause.equilibrium, so the engines are checked against an
     oracle that shares no code with the package."""
     sizes = np.array([b.size_m for b in scene.bodies])
     masses = np.array([b.mass_kg for b in scene.bodies])

@@ -15,7 +15,7 @@ import pytest
 
 from stackcause.coordinator import evaluation as ev
 from stackcause.coordinator.embedded import EmbeddedFarm
-from stackcause import statics, stats
+from stackcause import equilibrium, stats
 from stackcause.backends import create_backend
 from stackcause.cli import main
 from stackcause.client import Client
@@ -103,7 +103,7 @@ def test_near_limit_towers_have_the_drawn_static_margin():
     for e in range(4):
         tower = ev.draw_episode(cfg, e).initial
         assert tower == ev.draw_episode(cfg, e).initial  # deterministic
-        margin = statics.static_margin(tower)
+        margin = equilibrium.static_margin(tower)
         assert lo - 1e-6 <= margin <= hi + 1e-6
         margins.append(margin)
         # Same blocks, sizes and offset directions as without margin_m, only the offsets scaled.
@@ -126,7 +126,7 @@ def test_prediction_towers_straddle_the_static_limit_and_the_world_agrees():
         for i in range(12):
             tower = ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)
             assert tower == ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)
-            margin = statics.static_margin(tower)
+            margin = equilibrium.static_margin(tower)
             assert -0.006 - 1e-6 <= margin <= 0.006 + 1e-6
             fell, _, _ = world.run(tower, tower.poses)
             margins.append(margin)
@@ -163,10 +163,10 @@ def test_com_margins_are_the_static_rule():
         block = episode.blocks[0]
         uv = rng.uniform(-0.025, 0.025, (12, 2))
         fast = ev.com_margins(observed, block, uv)
-        slow = [statics.static_margin(ev.placed_at(observed, block, tuple(x))) for x in uv]
+        slow = [equilibrium.static_margin(ev.placed_at(observed, block, tuple(x))) for x in uv]
         np.testing.assert_allclose(fast, slow, atol=1e-12)
         best = ev.com_choice(observed, block)
-        best_margin = statics.static_margin(ev.placed_at(observed, block, best))
+        best_margin = equilibrium.static_margin(ev.placed_at(observed, block, best))
         assert best_margin >= max(slow) - 1e-9
 
 
@@ -235,7 +235,7 @@ def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
     assert results["world_backend"] == "mujoco" and results["config"]["model_backend"] == "pybullet"
     assert results["config"]["margin_m"] == [0.008, 0.008] and results["config"]["offset_m"] == 0.01
     (drawn,) = results["episodes"]
-    assert statics.static_margin(parse_tower(drawn["tower"])) == pytest.approx(0.008, abs=1e-6)
+    assert equilibrium.static_margin(parse_tower(drawn["tower"])) == pytest.approx(0.008, abs=1e-6)
     assert results["comparisons"] == {}  # no centroid to pair against
     for s in ("centre", "com"):
         (ep,) = results["records"][s]
@@ -246,7 +246,7 @@ def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
     assert results["records"]["centre"][0]["steps"][0]["commanded"]["u"] == pytest.approx(0.0)
 
 
-def test_the_world_hands_on_its_tower_at_rest():
+def test_the_world_hands_on_its_tower_through_observation_conditioning():
     cfg = ev.EvalConfig(**{**SMALL, "blocks": (4, 4), "offset_m": 0.01, "margin_m": (0.004, 0.004)})
     tower = ev.draw_episode(cfg, 0).initial
     noisy = tower.poses.copy()
@@ -257,5 +257,5 @@ def test_the_world_hands_on_its_tower_at_rest():
         x2, y2, z2, w2 = noisy[i, 3:7]
         noisy[i, 3:7] = [w * x2 + x * w2 + y * z2 - z * y2, w * y2 - x * z2 + y * w2 + z * x2,
                          w * z2 + x * y2 - y * x2 + z * w2, w * w2 - x * x2 - y * y2 - z * z2]
-    rested = ev.at_rest(tower.with_poses(noisy))
+    rested = ev.handed_on(tower.with_poses(noisy))
     np.testing.assert_allclose(rested.poses, tower.poses, atol=1e-9)  # flat, touching, x, y and yaw kept

@@ -1,6 +1,6 @@
 """What both physics backends must get right, checked on each (real engines).
 
-The reference is the static centre-of-mass rule (stackcause.statics); towers
+The reference is the static centre-of-mass rule (stackcause.equilibrium); towers
 are chosen with a margin of at least ~5% of the block width on the side they
 should fall, since engines legitimately differ inside that band.
 """
@@ -13,7 +13,7 @@ import pytest
 from stackcause.backends import create_backend
 from stackcause.noise import SensorNoise, sample_true_states
 from stackcause.physics import SimSettings
-from stackcause.statics import static_margin
+from stackcause.equilibrium import static_margin
 from stackcause.tower import Tower, parse_tower
 
 from .towers import CUBE, aligned, column
