@@ -28,6 +28,7 @@ import collections
 from dataclasses import dataclass, field
 from typing import Any
 
+from stackcause import defaults
 from stackcause.errors import (
     Busy,
     FarmError,
@@ -38,6 +39,7 @@ from stackcause.errors import (
     QueryTimeout,
     SimulationFailed,
     StackcauseError,
+    UnknownBackend,
     from_wire,
 )
 from stackcause.physics import RolloutOutcomes
@@ -47,7 +49,7 @@ from .plans import QueryPlan, RolloutJob, Step
 
 @dataclass(frozen=True)
 class DispatchConfig:
-    default_backend: str = "mujoco"
+    default_backend: str = defaults.BACKEND
     credits_per_slot: int = 2
     job_timeout_s: float = 20.0
     max_attempts: int = 6
@@ -179,8 +181,12 @@ class QueryState:
 
 
 class Dispatcher:
-    def __init__(self, config: DispatchConfig | None = None):
+    """``known_backends``: the backend names the coordinator's plugins register (None: not checked). A query for a
+    name that is neither known nor run by a live worker is an ``unknown_backend`` error, not ``no_workers``."""
+
+    def __init__(self, config: DispatchConfig | None = None, known_backends: frozenset[str] | None = None):
         self.config = config or DispatchConfig()
+        self.known_backends = known_backends
         self.workers: dict[str, WorkerState] = {}
         self.queries: dict[str, QueryState] = {}
         self.attempts: dict[str, Attempt] = {}
@@ -253,6 +259,11 @@ class Dispatcher:
             return
         if not self.live_workers(backend):
             alive = sorted({w.backend for w in self.workers.values()})
+            if self.known_backends is not None and backend not in self.known_backends:
+                known = sorted(self.known_backends | set(alive))
+                out.append(ReplyError(ev.query_id, UnknownBackend(
+                    f"no backend named {backend!r}; known backends: {', '.join(known) or 'none'}", field="backend")))
+                return
             out.append(
                 ReplyError(
                     ev.query_id,

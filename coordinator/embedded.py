@@ -5,6 +5,11 @@ coordinator runs in this process on a Zenoh peer session listening on a free
 loopback port; workers are separate processes (one per core by default) that
 connect to it; multicast scouting is off everywhere. Nothing to configure, no
 router. Leaving the context ends every process it started.
+
+Start-up fails fast and says why: the backend is checked in this process first
+(an unknown name is ``unknown_backend``, a missing engine ``backend_unavailable``,
+before any process starts), and a worker that exits while the farm waits for
+it ends the wait at once with the last lines of its own stderr.
 """
 
 from __future__ import annotations
@@ -13,8 +18,9 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from typing import Any, Sequence
+from typing import IO, Any, Sequence
 
 from stackcause.errors import FarmError
 from stackcause.zenoh_config import free_tcp_endpoint, make_config
@@ -57,34 +63,59 @@ class EmbeddedFarm:
         self.session: Any = None
         self.service: CoordinatorService | None = None
         self.processes: list[subprocess.Popen[bytes]] = []
+        self._stderr: dict[int, IO[bytes]] = {}  # pid -> the file its stderr goes to (quiet mode)
 
     def __enter__(self) -> "EmbeddedFarm":
         import zenoh
 
+        from stackcause.backends import require_backend
+
+        require_backend(self.backend)  # unknown name or missing engine: say so now, not after a timeout
         try:
             self.session = zenoh.open(make_config(mode="peer", listen=[self.endpoint]))
             self.service = CoordinatorService(self.session, self.config).start()
             for _ in range(self.n_workers):
                 self.add_worker()
-            if not self.service.wait_for_workers(self.n_workers, self.backend, self.start_timeout_s):
-                dead = [p.args for p in self.processes if p.poll() is not None]
-                raise FarmError(
-                    f"only {len(self.service.dispatcher.workers)} of {self.n_workers} local workers started"
-                    + (f"; exited: {dead}" if dead else "")
-                )
+            self._wait_for_workers()
         except BaseException:
             self.__exit__(None, None, None)
             raise
         return self
 
+    def _wait_for_workers(self) -> None:
+        """Until every worker has joined; a worker that exits first ends the wait with its own error."""
+        assert self.service is not None
+        deadline = time.monotonic() + self.start_timeout_s
+        while not self.service.wait_for_workers(self.n_workers, self.backend, 0.05):
+            dead = [p for p in self.processes if p.poll() is not None]
+            if dead:
+                raise FarmError(f"a local worker exited during start-up (exit code {dead[0].returncode})"
+                                + self._stderr_tail(dead[0]))
+            if time.monotonic() >= deadline:
+                raise FarmError(f"only {len(self.service.dispatcher.workers)} of {self.n_workers} local workers "
+                                f"joined within {self.start_timeout_s:g} s" + self._stderr_tail(self.processes[0]))
+
+    def _stderr_tail(self, proc: subprocess.Popen[bytes], lines: int = 15) -> str:
+        file = self._stderr.get(proc.pid)
+        if file is None:
+            return ""
+        file.flush()
+        file.seek(0)
+        text = file.read().decode("utf-8", "replace").strip().splitlines()[-lines:]
+        return ("; its stderr:\n  " + "\n  ".join(text)) if text else "; it wrote nothing to stderr"
+
     def add_worker(self, backend: str | None = None, threads: int = 1) -> subprocess.Popen[bytes]:
-        out = subprocess.DEVNULL if self.quiet else None
+        stderr: Any = None
+        if self.quiet:  # kept, so a worker that fails can say why
+            stderr = tempfile.TemporaryFile(prefix="stackcause-worker-")
         proc = subprocess.Popen(
             worker_command(backend or self.backend, self.endpoint, threads, self.worker_args),
-            stdout=out,
-            stderr=out,
+            stdout=subprocess.DEVNULL if self.quiet else None,
+            stderr=stderr,
             start_new_session=True,
         )
+        if stderr is not None:
+            self._stderr[proc.pid] = stderr
         self.processes.append(proc)
         return proc
 
@@ -100,6 +131,9 @@ class EmbeddedFarm:
                 proc.kill()
                 proc.wait()
         self.processes.clear()
+        for file in self._stderr.values():
+            file.close()
+        self._stderr.clear()
         if self.service is not None:
             self.service.close()
             self.service = None

@@ -47,13 +47,14 @@ the highest estimate wins.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from stackcause import geometry, stats
+from stackcause import defaults, geometry, stats
 from stackcause.errors import InvalidInput, LimitExceeded
 from stackcause.conditioning import ConditionedTower
 from stackcause.noise import ACTUATION_STREAM, ActuationNoise, SensorNoise, sample_true_states
@@ -75,9 +76,9 @@ from .requests import (
 )
 from .stopping import clopper_pearson, judge, looks_for
 
-DEFAULT_GRID = 11
-DEFAULT_THRESHOLD = 0.9
-DEFAULT_SAMPLES_PER_CANDIDATE = 100
+DEFAULT_GRID = defaults.GRID
+DEFAULT_THRESHOLD = defaults.THRESHOLD
+DEFAULT_SAMPLES_PER_CANDIDATE = defaults.SAMPLES_PER_CANDIDATE
 DEFAULT_ALPHA = 0.01  # per look; 0.05 let a near-threshold column flip (docs/placement.md)
 MAX_YAWS = 16
 STRATEGIES = ("centroid", "argmax")
@@ -107,6 +108,11 @@ class PlacementRequest:
     candidates: tuple[tuple[float, float], ...] | None = None  # explicit (u, v) in the support frame, instead of the grid
     given_standing: bool = True  # condition the belief on the observed tower standing (coordinator/evidence.py)
     observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
+
+    @property
+    def deterministic(self) -> bool:
+        """No sensor and no actuation noise: every sample of a candidate is the same rollout."""
+        return self.sensor_noise.is_zero and self.actuation_noise.is_zero
 
 
 MAX_CANDIDATES = 256
@@ -141,7 +147,7 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
                 f"must name a block of the tower ({', '.join(b.name for b in tower.blocks)}), got {support!r}",
                 field="support",
             )
-    strategy = data.get("strategy", "centroid")
+    strategy = data.get("strategy", defaults.STRATEGY)
     if strategy not in STRATEGIES:
         raise InvalidInput(f"must be one of {', '.join(STRATEGIES)}, got {strategy!r}", field="strategy")
     exhaustive = data.get("exhaustive", False)
@@ -163,7 +169,7 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
     if len(set(yaws)) != len(yaws):
         raise InvalidInput("candidate yaws must be distinct", field="yaws")
     candidates = _candidates_field(data)
-    given_standing = data.get("given_standing", True)
+    given_standing = data.get("given_standing", defaults.GIVEN_STANDING)
     if not isinstance(given_standing, bool):
         raise InvalidInput("must be a boolean", field="given_standing")
     request = PlacementRequest(
@@ -182,7 +188,7 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
         exhaustive=exhaustive,
         impute="none" if exhaustive else impute,
         alpha=float_field(data, "alpha", DEFAULT_ALPHA, 1e-6, 0.5),
-        seed=int_field(data, "seed", 0, 0, MAX_SEED),
+        seed=int_field(data, "seed", defaults.SEED, 0, MAX_SEED),
         sensor_noise=SensorNoise.from_dict(data.get("sensor_noise"), "sensor_noise"),
         actuation_noise=ActuationNoise.from_dict(data.get("actuation_noise"), "actuation_noise"),
         backend=backend_field(data),
@@ -191,6 +197,8 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
         given_standing=given_standing,
     )
     CandidateGrid.build(request)  # the footprint check: fail at validation, not in the plan
+    if request.deterministic:  # every sample of a candidate is the same rollout: one is the exact answer
+        request = dataclasses.replace(request, samples_per_candidate=1)
     return request
 
 
@@ -852,6 +860,11 @@ class PlacementPlan:
             },
             "candidates": grid,
         }
+        out["deterministic"] = req.deterministic
+        if req.deterministic:  # one exact rollout per candidate: no sampling interval
+            for est in (*grid, chosen):
+                est["ci"] = [est["p"] if "p" in est else est["p_stable"]] * 2
+            out["ci"] = chosen["ci"]
         return out
 
 

@@ -59,7 +59,10 @@ def sample_chunks(n_samples: int, chunk: int) -> list[np.ndarray]:
 
 
 class StabilityPlan:
-    """Monte Carlo over S0 ~ p(S0 | z0) with A = NULL: one rollout per sample."""
+    """Monte Carlo over S0 ~ p(S0 | z0) with A = NULL: one rollout per sample.
+
+    Without sensor noise every sample is the observed tower itself and the engines are deterministic, so one
+    rollout is the exact answer: the plan runs one, and the answer says ``deterministic`` (``ci`` is [p, p])."""
 
     kind = "stability"
 
@@ -67,17 +70,19 @@ class StabilityPlan:
         self.request = request
         self.backend = request.backend
         self.job_rollouts = job_rollouts
+        self.deterministic = request.sensor_noise.is_zero
+        self.samples = 1 if self.deterministic else request.samples
         self._pending: set[int] = set()
         n = request.tower.n_blocks
-        self._fell = np.zeros(request.samples, dtype=bool)
-        self._block_fell = np.zeros((request.samples, n), dtype=bool)
-        self._sim_time = np.zeros(request.samples)
+        self._fell = np.zeros(self.samples, dtype=bool)
+        self._block_fell = np.zeros((self.samples, n), dtype=bool)
+        self._sim_time = np.zeros(self.samples)
 
     def start(self) -> Step:
         req = self.request
         tower = req.tower
         jobs = []
-        for key, idx in enumerate(sample_chunks(req.samples, self.job_rollouts)):
+        for key, idx in enumerate(sample_chunks(self.samples, self.job_rollouts)):
             poses = sample_true_states(tower.poses, tower.sizes, req.sensor_noise, req.seed, idx)
             jobs.append(RolloutJob(key, tower.scene, poses, req.settings, tag=idx))
             self._pending.add(key)
@@ -97,20 +102,21 @@ class StabilityPlan:
 
     def progress(self) -> tuple[int, int]:
         """Rollouts done and planned so far."""
-        return self.request.samples - self._pending_rollouts(), self.request.samples
+        return self.samples - self._pending_rollouts(), self.samples
 
     def _pending_rollouts(self) -> int:
-        return sum(min(self.job_rollouts, self.request.samples - k * self.job_rollouts) for k in self._pending)
+        return sum(min(self.job_rollouts, self.samples - k * self.job_rollouts) for k in self._pending)
 
     def answer(self) -> dict[str, Any]:
         req = self.request
-        n = req.samples
+        n = self.samples
         stood = int(n - self._fell.sum())
-        lo, hi = stats.wilson_interval(stood, n)
+        lo, hi = (stood / n, stood / n) if self.deterministic else stats.wilson_interval(stood, n)
         return {
             "query": "stability",
             "p_stable": stood / n,
             "ci": [lo, hi],
+            "deterministic": self.deterministic,
             "samples": n,
             "stood": stood,
             "rollouts": n,

@@ -11,11 +11,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from stackcause import defaults
 from stackcause.conditioning import ConditionedTower, Tolerances, condition_observation
 from stackcause.errors import InvalidInput, LimitExceeded
 from stackcause.noise import SensorNoise
 from stackcause.physics import SimSettings
-from stackcause.tower import Tower, parse_tower
+from stackcause.tower import MAX_BLOCKS, Tower, parse_tower
 
 API_VERSION = 1
 MAX_SEED = 2**63 - 1
@@ -26,19 +27,15 @@ class Limits:
     """What one query may ask for; configurable on the coordinator."""
 
     max_samples: int = 20_000
-    max_blocks: int = 32
+    max_blocks: int = MAX_BLOCKS  # the tower format's own limit; a coordinator may lower it, never raise it
     max_grid: int = 25
     max_samples_per_candidate: int = 1_000
     max_explain_samples: int = 20_000
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "Limits":
-        data = dict(data or {})
-        known = {f for f in cls.__dataclass_fields__}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InvalidInput(f"unknown limit {unknown[0]!r}", field=f"limits.{unknown[0]}")
-        return cls(**{k: int(v) for k, v in data.items()})
+    def __post_init__(self) -> None:
+        if self.max_blocks > MAX_BLOCKS:
+            raise InvalidInput(f"{self.max_blocks} is over the tower format's limit of {MAX_BLOCKS} blocks",
+                               field="limits.max_blocks", limit=MAX_BLOCKS)
 
 
 @dataclass(frozen=True)
@@ -46,8 +43,8 @@ class StabilityRequest:
     """P(Y = stands | z0, do(A = NULL)) by Monte Carlo over S0 ~ p(S0 | z0)."""
 
     tower: Tower
-    samples: int = 200
-    seed: int = 0
+    samples: int = defaults.SAMPLES
+    seed: int = defaults.SEED
     sensor_noise: SensorNoise = field(default_factory=SensorNoise)
     backend: str | None = None
     settings: SimSettings = field(default_factory=SimSettings)
@@ -148,8 +145,8 @@ def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
     return StabilityRequest(
         tower=observation.tower,
         observation=observation,
-        samples=int_field(data, "samples", 200, 1, limits.max_samples, limit_name="max_samples"),
-        seed=int_field(data, "seed", 0, 0, MAX_SEED),
+        samples=int_field(data, "samples", defaults.SAMPLES, 1, limits.max_samples, limit_name="max_samples"),
+        seed=int_field(data, "seed", defaults.SEED, 0, MAX_SEED),
         sensor_noise=SensorNoise.from_dict(data.get("sensor_noise"), "sensor_noise"),
         backend=backend_field(data),
         settings=settings_field(data),

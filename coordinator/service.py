@@ -67,6 +67,17 @@ class _CancelRequest:
 MAX_CLIENT_ID = 64
 
 
+def registered_backends() -> frozenset[str] | None:
+    """The backend names this process's plugins register, so an unknown name is refused at once (None: unknown)."""
+    try:
+        from stackcause.backends import default_registry
+
+        return frozenset(default_registry().names())
+    except Exception:  # a broken third-party plugin must not stop the coordinator; names are then not checked
+        log.exception("could not list the installed backend plugins")
+        return None
+
+
 def selector_parameters(text: str) -> dict[str, str]:
     """``a=1;b`` (Zenoh's separator) or ``a=1&b`` into a dict; a bare name maps to ``"true"``."""
     out: dict[str, str] = {}
@@ -84,7 +95,7 @@ class CoordinatorService:
         self.session = session
         self.config = config or CoordinatorConfig()
         self.clock = clock
-        self.dispatcher = dispatch.Dispatcher(self.config.dispatch)
+        self.dispatcher = dispatch.Dispatcher(self.config.dispatch, known_backends=registered_backends())
         self._events: queue.Queue[object] = queue.Queue()
         self._open: dict[str, _OpenQuery] = {}
         self._ids = itertools.count(1)

@@ -43,7 +43,7 @@ def stackcause_register_backends(registry: Any) -> None:
             name="mujoco",
             summary="MuJoCo 4 rigid boxes, stiff contacts, native batched stepping (mujoco.batch)",
             engine_modules=("mujoco",),
-            install_hint="install it with: pip install 'mujoco>=4.0'",
+            install_hint="install it with: pip install 'stackcause[mujoco]'",
             factory=create,
             options=dict(OPTIONS),
         )

@@ -38,7 +38,7 @@ def stackcause_register_backends(registry: "BackendRegistry") -> None:
             name="pybullet",
             summary="PyBullet (Bullet 3) rigid bodies, one fresh DIRECT-mode world per rollout",
             engine_modules=("pybullet",),
-            install_hint="install it with: pip install 'pybullet>=3.2.6'",
+            install_hint="install it with: pip install 'stackcause[pybullet]'",
             factory=create,
             options={
                 "timestep_s": "physics step in seconds (default 1/480)",

@@ -39,17 +39,24 @@ class BackendType:
     options: dict[str, Any] = field(default_factory=dict)
 
     def available(self) -> bool:
-        return all(importlib.util.find_spec(m) is not None for m in self.engine_modules)
+        return not self.missing_modules()
 
-    def create(self, **options: Any) -> PhysicsBackend:
-        missing = [m for m in self.engine_modules if importlib.util.find_spec(m) is None]
+    def missing_modules(self) -> list[str]:
+        return [m for m in self.engine_modules if importlib.util.find_spec(m) is None]
+
+    def require(self) -> "BackendType":
+        """This type, if its engine is installed; else :class:`BackendUnavailable` saying what to install."""
+        missing = self.missing_modules()
         if missing:
             raise BackendUnavailable(
                 f"backend {self.name!r} needs the Python module {missing[0]!r}, which is not installed; "
                 f"{self.install_hint}",
                 field="backend",
             )
-        return self.factory(**options)
+        return self
+
+    def create(self, **options: Any) -> PhysicsBackend:
+        return self.require().factory(**options)
 
 
 class BackendRegistry:
@@ -102,3 +109,9 @@ def default_registry() -> BackendRegistry:
 
 def create_backend(name: str, **options: Any) -> PhysicsBackend:
     return default_registry().create(name, **options)
+
+
+def require_backend(name: str) -> BackendType:
+    """The installed backend type ``name``, checked without loading its engine:
+    :class:`UnknownBackend` or :class:`BackendUnavailable` at once otherwise."""
+    return default_registry().get(name).require()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import logging
 import signal
@@ -17,10 +18,12 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
+from . import __version__, defaults
+from .eta import WorkEstimate, format_duration
 from . import config as configfile
 from .errors import StackcauseError
 
@@ -40,20 +43,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        if type(exc).__name__ != "ZError":
+            raise
+        # A zenoh session that would not open (an endpoint it cannot bind or reach, a TLS file it cannot use):
+        # the message, not a traceback of this program.
+        from .zenoh_config import zenoh_error_text
+
+        print(f"stackcause: error: zenoh: {zenoh_error_text(exc)}", file=sys.stderr)
+        return 1
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stackcause", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"stackcause {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the farm is doing")
     sub = parser.add_subparsers(metavar="COMMAND")
 
     p = sub.add_parser("predict", help="probability that each tower stands, P(Y | z0, do(A=NULL))")
     p.add_argument("towers", nargs="+", type=Path, metavar="TOWER.json")
-    p.add_argument("--samples", type=int, default=200, help="Monte Carlo samples of the true state (default 200)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sensor-sigma", type=float, default=0.0, metavar="METRES",
-                   help="standard deviation of every block's observed x and y (default 0)")
-    p.add_argument("--sensor-sigma-yaw", type=float, default=0.0, metavar="RADIANS")
+    p.add_argument("--samples", type=int, default=defaults.SAMPLES,
+                   help=f"Monte Carlo samples of the true state (default {defaults.SAMPLES})")
+    p.add_argument("--seed", type=int, default=defaults.SEED)
+    p.add_argument("--sensor-sigma", type=float, default=defaults.SENSOR_SIGMA_M, metavar="METRES",
+                   help="standard deviation of every block's observed x and y (default 0: no noise, deterministic)")
+    p.add_argument("--sensor-sigma-yaw", type=float, default=defaults.SENSOR_SIGMA_YAW_RAD, metavar="RADIANS")
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="one JSON object per tower per line")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
@@ -62,12 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("explain", help="why did the tower fall (or stand)? counterfactual PN/PS/PNS per cause")
     p.add_argument("episode", type=Path, metavar="EPISODE.json", help="an episode file (docs/explain.md)")
-    p.add_argument("--samples", type=int, default=1000, help="abduction samples (default 1000)")
+    p.add_argument("--samples", type=int, default=defaults.EXPLAIN_SAMPLES,
+                   help=f"abduction samples (default {defaults.EXPLAIN_SAMPLES})")
     p.add_argument("--min-accepted", type=int, default=None, metavar="N",
                    help="draw more samples until N are consistent with the evidence (up to --max-samples)")
     p.add_argument("--max-samples", type=int, default=None, metavar="N",
                    help="with --min-accepted: at most N abduction samples in all (default 10 x --samples)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=defaults.SEED)
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
@@ -77,18 +92,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("place", help="where should the next block go? P(stands | z0, do(A=a)) over a grid on the top face")
     p.add_argument("tower", type=Path, metavar="TOWER.json")
     p.add_argument("--block", type=Path, required=True, metavar="BLOCK.json", help="the next block: size, mass, friction")
-    p.add_argument("--grid", type=int, default=11, help="N x N candidate positions on the top face (default 11)")
-    p.add_argument("--threshold", type=float, default=0.9, help="P(stable) a candidate must reach (default 0.9)")
-    p.add_argument("--samples-per-candidate", type=int, default=100, metavar="N", help="per-candidate cap (default 100)")
-    p.add_argument("--sensor-sigma", type=float, default=0.002, metavar="METRES",
-                   help="standard deviation of every block's observed x and y (default 0.002)")
-    p.add_argument("--actuation-sigma", type=float, default=0.003, metavar="METRES",
-                   help="standard deviation of the executed placement's x and y (default 0.003)")
+    p.add_argument("--grid", type=int, default=defaults.GRID,
+                   help=f"N x N candidate positions on the top face (default {defaults.GRID})")
+    p.add_argument("--threshold", type=float, default=defaults.THRESHOLD,
+                   help=f"P(stable) a candidate must reach (default {defaults.THRESHOLD:g})")
+    p.add_argument("--samples-per-candidate", type=int, default=defaults.SAMPLES_PER_CANDIDATE, metavar="N",
+                   help=f"per-candidate cap (default {defaults.SAMPLES_PER_CANDIDATE})")
+    p.add_argument("--sensor-sigma", type=float, default=defaults.SENSOR_SIGMA_M, metavar="METRES",
+                   help="standard deviation of every block's observed x and y (default 0: no noise)")
+    p.add_argument("--actuation-sigma", type=float, default=defaults.ACTUATION_SIGMA_M, metavar="METRES",
+                   help="standard deviation of the executed placement's x and y (default 0: no noise)")
     p.add_argument("--support", default=None, metavar="NAME", help="place on this block (default: the highest top)")
     p.add_argument("--yaws", type=float, nargs="+", default=None, metavar="RADIANS",
                    help="candidate yaws relative to the support block (default 0)")
-    p.add_argument("--strategy", choices=("centroid", "argmax"), default="centroid")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--strategy", choices=("centroid", "argmax"), default=defaults.STRATEGY)
+    p.add_argument("--seed", type=int, default=defaults.SEED)
     p.add_argument("--exhaustive", action="store_true", help="sample every candidate to the cap (no adaptive stopping)")
     p.add_argument("--impute", choices=("convex", "none"), default=None,
                    help="adaptive mode: infer outcomes from per-sample convexity of the stable set (convex, the "
@@ -108,6 +126,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     _farm_arguments(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("examples", help="list the example towers, blocks and episodes that ship with stackcause")
+    p.add_argument("--copy", type=Path, default=None, metavar="DIR", help="copy them into DIR (created if missing)")
+    p.add_argument("--force", action="store_true", help="with --copy: overwrite files of the same name")
+    p.set_defaults(func=cmd_examples)
 
     p = sub.add_parser("evaluate", help="episodes of the stacking task against a world: accuracy, Brier, success per strategy")
     p.add_argument("--episodes", type=int, default=10)
@@ -138,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --report: the stability prediction again at these sensor sigmas (same towers)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the results (metrics and per-step records) as JSON")
-    p.add_argument("--report", type=Path, default=None, metavar="DIR", help="write DIR/report.md with plots")
+    p.add_argument("--report", type=Path, nargs="?", const=Path("out/evaluation"), default=None, metavar="DIR",
+                   help="write DIR/report.md with plots (DIR default out/evaluation)")
     p.add_argument("--sweep", type=float, nargs="*", default=None, metavar="METRES",
                    help="with --report: actuation sigmas for the success-versus-noise plot (default 0.001 0.003 0.006 0.01)")
     p.add_argument("--sweep-sensor", action="store_true", help="sweep the sensor sigma instead of the actuation sigma")
@@ -187,7 +211,8 @@ def _farm_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
                    help="zenoh JSON5 config for the client (TLS, credentials)")
     p.add_argument("--workers", type=int, default=None, help="embedded farm: worker processes (default: one per core)")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="SECONDS")
+    p.add_argument("--timeout", type=float, default=defaults.TIMEOUT_S, metavar="SECONDS",
+                   help=f"how long to wait for an answer before cancelling the query (default {defaults.TIMEOUT_S:g})")
 
 
 @contextlib.contextmanager
@@ -201,7 +226,7 @@ def _client(args: argparse.Namespace) -> Iterator[Any]:
         return
     from stackcause.coordinator.embedded import EmbeddedFarm
 
-    backend = args.backend or "mujoco"
+    backend = args.backend or defaults.BACKEND
     with EmbeddedFarm(workers=args.workers, backend=backend) as farm:
         with Client(farm.endpoint, timeout_s=args.timeout) as client:
             yield client
@@ -241,19 +266,40 @@ def _progress(label: str) -> Iterator[ProgressBar]:
         bar.close()
 
 
-def _emit(answer: dict[str, Any], as_json: bool, text: str) -> None:
-    """One answer on stdout: a JSON line, or the human text and where its picture went."""
+def _emit(answer: dict[str, Any], as_json: bool, text: str, draw: Callable[[], Path] | None = None) -> None:
+    """One answer on stdout: a JSON line, or the human text and where its picture went.
+
+    The text comes first and the picture (``draw``, which imports matplotlib) after it, so the answer is on
+    the screen while the picture is drawn; a JSON line carries the picture's path, so it waits for it."""
     if as_json:
+        if draw is not None:
+            answer["plot"] = str(draw())
         print(json.dumps(answer), flush=True)
         return
     print(text, flush=True)
-    if "plot" in answer:
-        print(f"  picture: {answer['plot']}", flush=True)
+    if draw is not None:
+        print(f"  picture: {draw()}", flush=True)
+
+
+def _require_pictures(args: argparse.Namespace) -> None:
+    """``--plot`` without matplotlib: say so before any work starts."""
+    if getattr(args, "plot", None) is not None and not pictures_available():
+        raise StackcauseError(f"--plot needs matplotlib, which is not installed; {PLOTS_HINT}", field="plot")
+
+
+PLOTS_HINT = "install it with: pip install 'stackcause[plots]'"
+
+
+def pictures_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("matplotlib") is not None
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
     from .tower import load_tower
 
+    _require_pictures(args)
     towers = [(path, load_tower(path)) for path in args.towers]  # fail fast on a bad file
     with _client(args) as client:
         for k, (path, tower) in enumerate(towers):
@@ -268,19 +314,25 @@ def cmd_predict(args: argparse.Namespace) -> int:
                     progress=bar,
                 )
             answer = {"tower": str(path), **answer}
+            draw = None
             if args.plot is not None:
-                from .pictures import stability_picture
-
                 target = args.plot if len(towers) == 1 else args.plot.with_name(f"{args.plot.stem}-{k + 1}{args.plot.suffix}")
-                answer["plot"] = str(stability_picture(tower, answer, target, title=f"{path.name}: P(stands) = {answer['p_stable']:.3f}"))
-            _emit(answer, args.json, format_stability(answer))
+                draw = functools.partial(_stability_picture, tower, answer, target, path.name)
+            _emit(answer, args.json, format_stability(answer), draw)
     return 0
+
+
+def _stability_picture(tower: Any, answer: dict[str, Any], target: Path, name: str) -> Path:
+    from .pictures import stability_picture
+
+    return stability_picture(tower, answer, target, title=f"{name}: P(stands) = {answer['p_stable']:.3f}")
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
     from stackcause.coordinator.episodes import load_episode
     from stackcause.coordinator.explain import format_explanation
 
+    _require_pictures(args)
     episode = load_episode(args.episode)  # fail fast on a bad file, before a farm starts
     with _client(args) as client:
         with _progress(str(args.episode)) as bar:
@@ -289,11 +341,12 @@ def cmd_explain(args: argparse.Namespace) -> int:
             answer = client.explain(episode, samples=args.samples, seed=args.seed, backend=args.backend, progress=bar,
                                     **options)
     answer = {"episode_file": str(args.episode), **answer}
+    draw = None
     if args.plot is not None:
         from .pictures import explanation_picture
 
-        answer["plot"] = str(explanation_picture(episode, answer, args.plot))
-    _emit(answer, args.json, format_explanation(answer))
+        draw = functools.partial(explanation_picture, episode, answer, args.plot)
+    _emit(answer, args.json, format_explanation(answer), draw)
     return 0
 
 
@@ -302,11 +355,11 @@ def cmd_place(args: argparse.Namespace) -> int:
 
     from .tower import load_tower
 
+    from .client import load_json_file
+
+    _require_pictures(args)
     tower = load_tower(args.tower)  # fail fast on a bad file, before a farm starts
-    try:
-        block = json.loads(args.block.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise StackcauseError(f"cannot read the block file {args.block}: {exc}", field="block") from None
+    block = load_json_file(args.block, "block")
     options: dict[str, Any] = {}
     if args.support is not None:
         options["support"] = args.support
@@ -324,11 +377,12 @@ def cmd_place(args: argparse.Namespace) -> int:
                 seed=args.seed, exhaustive=args.exhaustive, backend=args.backend, progress=bar, **options,
             )
     answer = {"tower": str(args.tower), **answer}
+    draw = None
     if args.plot is not None:
         from .pictures import placement_picture
 
-        answer["plot"] = str(placement_picture(tower, answer, args.plot, title=args.tower.name))
-    _emit(answer, args.json, format_placement(answer))
+        draw = functools.partial(placement_picture, tower, answer, args.plot, title=args.tower.name)
+    _emit(answer, args.json, format_placement(answer), draw)
     return 0
 
 
@@ -341,15 +395,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from stackcause.coordinator.explain import format_explanation
     from stackcause.coordinator.placement import format_placement
 
+    from stackcause import examples
+
     from .geometry import settle_heights
-    from .pictures import explanation_picture, placement_picture, stability_picture
     from .tower import Block, load_tower
 
-    examples = Path(__file__).resolve().parent.parent / "examples"
-    tower = load_tower(examples / DEMO_TOWER)
-    block = json.loads((examples / DEMO_BLOCK).read_text())
+    tower = load_tower(examples.path(DEMO_TOWER))
+    block = json.loads(examples.path(DEMO_BLOCK).read_text())
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if pictures_available():
+        from .pictures import explanation_picture, placement_picture, stability_picture
+    else:
+        print(f"(no pictures: matplotlib is not installed; {PLOTS_HINT})\n", flush=True)
+
+        def stability_picture(*_: Any, **__: Any) -> str:
+            return "not drawn"
+
+        placement_picture = explanation_picture = stability_picture
     sensor, actuation = 0.002, 0.003
     started = time.monotonic()
     where = "coordinator at " + ", ".join(args.connect) if args.connect else "an embedded farm"
@@ -362,7 +425,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                       backend=args.backend, progress=bar)
         answer = {"tower": f"examples/{DEMO_TOWER}", **answer}
         print("1. Will the tower stand?")
-        print(format_stability(answer))
+        print(format_stability(answer), flush=True)
         title = f"{DEMO_TOWER}: P(stands) = {answer['p_stable']:.3f}"
         print(f"  picture: {stability_picture(tower, answer, out / '1-stability.png', title=title)}\n", flush=True)
 
@@ -373,7 +436,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                          backend=args.backend, progress=bar)
         placement = {"tower": f"examples/{DEMO_TOWER}", **placement}
         print("2. Where should the next block go?")
-        print(format_placement(placement))
+        print(format_placement(placement), flush=True)
         print(f"  picture: {placement_picture(tower, placement, out / '2-placement.png', title=DEMO_TOWER)}\n",
               flush=True)
 
@@ -414,9 +477,30 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(f"3. A shaky gripper (actuation sd {shaky * 100:.1f} cm) released the block {slip * 100:.1f} cm right "
                   "of the command and the tower fell. Why?")
             print(format_explanation(explanation))
-            print(f"  episode: {out / '3-episode.json'}")
+            print(f"  episode: {out / '3-episode.json'}", flush=True)
             print(f"  picture: {explanation_picture(episode, explanation, out / '3-explanation.png')}\n", flush=True)
     print(f"done in {time.monotonic() - started:.1f} s; pictures in {out}/")
+    return 0
+
+
+def cmd_examples(args: argparse.Namespace) -> int:
+    """List the shipped examples, or copy them into a folder."""
+    from stackcause import examples
+
+    if args.copy is not None:
+        copied = examples.copy_to(args.copy, overwrite=args.force)
+        print(f"copied {len(copied)} example files to {args.copy}/; try:\n"
+              f"  stackcause predict {args.copy / 'tower5.json'} --sensor-sigma 0.003\n"
+              f"  stackcause place {args.copy / 'offset_top.json'} --block {args.copy / 'block.json'} "
+              "--sensor-sigma 0.002 --actuation-sigma 0.003\n"
+              f"  stackcause explain {args.copy / 'episode_toy.json'}")
+        return 0
+    print(f"examples shipped with stackcause {__version__} (in {examples.folder()}):")
+    for entry in examples.catalogue():
+        n = entry["blocks"]
+        what = entry["kind"] + (f", {n} block{'s' if n != 1 else ''}" if n else "")
+        print(f"  {entry['name']:24s} {what:20s} {entry['description']}".rstrip())
+    print("copy them with: stackcause examples --copy DIR")
     return 0
 
 
@@ -449,30 +533,42 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise StackcauseError(f"evaluate: {exc}", field="evaluate") from None
     args.backend = cfg.model_backend  # the embedded farm's workers run the model's backend
-    log = (lambda line: print(line, file=sys.stderr, flush=True)) if not args.json else None
+    if args.report is not None and not pictures_available():
+        raise StackcauseError(f"--report draws plots with matplotlib, which is not installed; {PLOTS_HINT}",
+                              field="report")
+    sweep_points = (args.sweep if args.sweep is not None else [0.001, 0.003, 0.006, 0.01]) if args.report else []
+    axis = "sensor_sigma_m" if args.sweep_sensor else "actuation_sigma_m"
+    sweep_points = [x for x in sweep_points if not math.isclose(x, getattr(cfg, axis))]
+    prediction_points = [x for x in (args.predict_sweep or []) if not math.isclose(x, cfg.sensor_sigma_m)] \
+        if args.report and cfg.predict_towers else []
+    clock = WorkEstimate()
+    clock.add("stability predictions", cfg.predict_towers * (1 + len(prediction_points)))
+    clock.add("episode runs", len(cfg.strategies) * (cfg.episodes + len(sweep_points) * (args.sweep_episodes or cfg.episodes)))
+    say = (lambda line: print(line, file=sys.stderr, flush=True)) if not args.json else (lambda line: None)
+    say(f"evaluate: {clock.summary()} (each episode run places up to {cfg.place} blocks); "
+        "how long it takes is said after the first episode run"
+        + (f"; report in {args.report}/" if args.report else ""))
+    log = _evaluation_log(clock, say)
+    quiet = _evaluation_log(clock, lambda line: None, say_eta=say)
     with create_backend(cfg.world_backend) as backend, _client(args) as client:
         world = ev.World(backend)
+        clock.start("stability predictions" if cfg.predict_towers else "episode runs", time.monotonic())
         results = ev.run_evaluation(cfg, client, world, examples=args.examples if args.report else 0, log=log)
         sweep: list[dict[str, Any]] = []
         prediction_sweep: list[dict[str, Any]] = []
         if args.report is not None:
-            axis = "sensor_sigma_m" if args.sweep_sensor else "actuation_sigma_m"
             for sigma in (args.sweep if args.sweep is not None else [0.001, 0.003, 0.006, 0.01]):
                 if math.isclose(sigma, getattr(cfg, axis)):
                     sweep.append(results)  # the main run is this point (all its episodes)
                     continue
                 point = dataclasses.replace(cfg, episodes=args.sweep_episodes or cfg.episodes, predict_towers=0,
                                             **{axis: sigma})
-                if log:
-                    log(f"sweep: {axis} = {sigma:g}")
-                sweep.append(ev.run_evaluation(point, client, ev.World(backend), log=None))
-            for sigma in (args.predict_sweep or []) if cfg.predict_towers else []:
-                if math.isclose(sigma, cfg.sensor_sigma_m):
-                    continue  # the main run's predictions are this point
-                if log:
-                    log(f"prediction sweep: sensor_sigma_m = {sigma:g}")
+                say(f"sweep: {axis} = {sigma:g}")
+                sweep.append(ev.run_evaluation(point, client, ev.World(backend), log=quiet))
+            for sigma in prediction_points:
+                say(f"prediction sweep: sensor_sigma_m = {sigma:g}")
                 point = dataclasses.replace(cfg, sensor_sigma_m=sigma)
-                predictions = ev.run_predictions(point, client, ev.World(backend))
+                predictions = ev.run_predictions(point, client, ev.World(backend), log=quiet)
                 prediction_sweep.append({"sensor_sigma_m": sigma, "metrics": ev.prediction_metrics(predictions)})
     if args.report is not None:
         command = "stackcause evaluate " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else None
@@ -489,12 +585,42 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluation_log(clock: "WorkEstimate", say: Callable[[str], None],
+                    say_eta: Callable[[str], None] | None = None) -> Callable[[str], None]:
+    """The evaluation's progress lines, counted into ``clock``, each episode run's line with the time left."""
+    def log(line: str) -> None:
+        now = time.monotonic()
+        eta = ""
+        if line.startswith("prediction:"):  # "k/N towers", said every tenth tower
+            clock.advance("stability predictions", 10, now)
+        elif line.startswith("episode"):
+            clock.advance("episode runs", 1, now)
+            left = clock.remaining_s()
+            if left is not None:
+                eta = f"  [about {format_duration(left)} left]"
+        say(line + eta)
+        if say_eta is not None and eta and clock.phases["episode runs"].done % 10 == 0:
+            say_eta(f"  {clock.phases['episode runs'].done} episode runs done{eta}")
+
+    return log
+
+
 def format_stability(answer: dict[str, Any]) -> str:
-    lo, hi = answer["ci"]
-    lines = [
-        f"{answer['tower']}: P(stands) = {answer['p_stable']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]"
-        f"  ({answer['samples']} samples, {answer['backend']}, seed {answer['seed']}, {answer.get('elapsed_s', 0):.2f} s)"
-    ]
+    head = answer.get("tower", "tower")
+    if answer.get("deterministic"):
+        verdict = "stands" if answer["p_stable"] == 1.0 else "falls"
+        lines = [
+            f"{head}: P(stands) = {answer['p_stable']:.0f}, it {verdict}: deterministic (no noise; one rollout of the "
+            f"observed tower, {answer['backend']}, {answer.get('elapsed_s', 0):.2f} s)",
+            "  give --sensor-sigma METRES (your sensor's noise) for the probability under an uncertain observation",
+        ]
+    else:
+        lo, hi = answer["ci"]
+        lines = [
+            f"{head}: P(stands) = {answer['p_stable']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]"
+            f"  ({answer['samples']} samples, {answer['backend']}, seed {answer['seed']}, "
+            f"{answer.get('elapsed_s', 0):.2f} s)"
+        ]
     risky = sorted((b for b in answer["blocks"] if b["p_fell"] > 0), key=lambda b: -b["p_fell"])[:3]
     if risky:
         lines.append("  most likely to fall: " + ", ".join(f"{b['name']} {b['p_fell']:.2f}" for b in risky))
@@ -530,19 +656,36 @@ def _wait_for_signal() -> None:
         pass
 
 
+@contextlib.contextmanager
+def _naming(config: Path | None) -> Iterator[None]:
+    """An error about a setting that came from the TOML file ``config`` names that file."""
+    try:
+        yield
+    except StackcauseError as exc:
+        if config is None or "file" in exc.details:
+            raise
+        raise type(exc)(exc.message, field=exc.field, **{**exc.details, "file": str(config)}) from None
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     _catch_stop_signals()
     import zenoh
 
     from stackcause.workers.worker import Worker
 
+    from .backends import require_backend
+
     conf = configfile.load_worker_config(args.config)
     backend = args.backend or conf.backend
-    threads = args.threads or conf.threads
+    threads = args.threads if args.threads is not None else conf.threads
+    if threads < 1:
+        raise StackcauseError(f"must be at least 1, got {threads}", field="threads")
     connect = args.connect or conf.connect
     listen = args.listen or conf.listen
-    zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
-                                    lease_ms=conf.lease_ms, shared_memory=conf.shared_memory, overrides=conf.zenoh)
+    require_backend(backend)  # an unknown name or a missing engine: say so before joining the farm
+    with _naming(args.config):
+        zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
+                                        lease_ms=conf.lease_ms, shared_memory=conf.shared_memory, overrides=conf.zenoh)
     with zenoh.open(zconf) as session:
         worker = Worker(session, backend, threads=threads, backend_options=conf.backend_options).start()
         print(f"worker {worker.worker_id}: backend {backend}, {threads} thread(s)", file=sys.stderr, flush=True)
@@ -561,13 +704,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from stackcause.coordinator.service import CoordinatorService
 
+    from .backends import default_registry
+
     conf = configfile.load_coordinator_config(args.config, default_backend=args.backend)
+    default_registry().get(conf.coordinator.dispatch.default_backend)  # an unknown name: say so now
     listen = args.listen or conf.listen
     connect = args.connect or conf.connect
     if not listen and not connect:
         listen = ["tcp/127.0.0.1:7447"]
-    zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
-                                    shared_memory=conf.shared_memory, overrides=conf.zenoh)
+    with _naming(args.config):
+        zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
+                                        shared_memory=conf.shared_memory, overrides=conf.zenoh)
     with zenoh.open(zconf) as session:
         service = CoordinatorService(session, conf.coordinator).start()
         where = ", ".join(listen or connect)

@@ -15,8 +15,8 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from . import protocol
-from .errors import CoordinatorUnreachable, QueryTimeout, StackcauseError, from_wire
+from . import defaults, protocol
+from .errors import CoordinatorUnreachable, InvalidInput, QueryTimeout, StackcauseError, from_wire
 from .tower import Tower, load_tower
 
 ProgressCallback = Callable[[int, int], None]
@@ -28,6 +28,9 @@ class Client:
     ``connect`` is one endpoint or several (``tcp/host:port``); ``config_file``
     a zenoh JSON5 file for TLS, credentials and the like. ``session`` reuses an
     open Zenoh session instead (the client then does not close it).
+
+    Every keyword default is :mod:`stackcause.defaults`, the same as the CLI's
+    and the API's (docs/api.md): in particular no noise unless you give it.
     """
 
     def __init__(
@@ -36,7 +39,7 @@ class Client:
         *,
         config_file: str | Path | None = None,
         session: Any = None,
-        timeout_s: float = 600.0,
+        timeout_s: float = defaults.TIMEOUT_S,
         mode: str = "client",
     ):
         from .zenoh_config import make_config
@@ -46,12 +49,15 @@ class Client:
         if session is None:
             import zenoh
 
+            from .zenoh_config import zenoh_error_text
+
             endpoints = [connect] if isinstance(connect, str) else list(connect or [])
             try:
                 session = zenoh.open(make_config(mode=mode, connect=endpoints, config_file=config_file))
             except zenoh.ZError as exc:
                 raise CoordinatorUnreachable(
-                    f"cannot reach a coordinator at {', '.join(endpoints) or 'the configured endpoints'}: {exc}",
+                    f"cannot reach a coordinator at {', '.join(endpoints) or 'the configured endpoints'}: "
+                    f"{zenoh_error_text(exc)}",
                     field="connect",
                 ) from None
         self.session = session
@@ -73,15 +79,17 @@ class Client:
         self,
         tower: Tower | dict[str, Any] | str | Path,
         *,
-        samples: int = 200,
-        seed: int = 0,
-        sensor_sigma_m: float = 0.0,
-        sensor_sigma_yaw_rad: float = 0.0,
+        samples: int = defaults.SAMPLES,
+        seed: int = defaults.SEED,
+        sensor_sigma_m: float = defaults.SENSOR_SIGMA_M,
+        sensor_sigma_yaw_rad: float = defaults.SENSOR_SIGMA_YAW_RAD,
         backend: str | None = None,
         settings: dict[str, Any] | None = None,
         progress: ProgressCallback | None = None,
     ) -> dict[str, Any]:
-        """P(tower stands | observation, do(A = NULL)) with a 95% interval."""
+        """P(tower stands | observation, do(A = NULL)) with a 95% interval.
+
+        Without sensor noise the answer is ``deterministic``: one rollout of the observed tower, ``ci`` [p, p]."""
         request: dict[str, Any] = {
             "tower": _tower_dict(tower),
             "samples": samples,
@@ -98,8 +106,8 @@ class Client:
         self,
         episode: dict[str, Any] | str | Path,
         *,
-        samples: int = 1000,
-        seed: int = 0,
+        samples: int = defaults.EXPLAIN_SAMPLES,
+        seed: int = defaults.SEED,
         backend: str | None = None,
         progress: ProgressCallback | None = None,
         **options: Any,
@@ -110,9 +118,7 @@ class Client:
         are the other request fields (``contrast_samples``, ``variables``, ``grid``, ...).
         """
         if isinstance(episode, (str, Path)):
-            import json
-
-            episode = json.loads(Path(episode).read_text())
+            episode = load_json_file(episode, "episode")
         request: dict[str, Any] = {"episode": episode, "samples": samples, "seed": seed, **options}
         if backend is not None:
             request["backend"] = backend
@@ -123,15 +129,15 @@ class Client:
         tower: Tower | dict[str, Any] | str | Path,
         block: dict[str, Any] | str | Path,
         *,
-        grid: int = 11,
-        threshold: float = 0.9,
-        samples_per_candidate: int = 100,
-        sensor_sigma_m: float = 0.0,
-        sensor_sigma_yaw_rad: float = 0.0,
-        actuation_sigma_m: float = 0.0,
-        actuation_sigma_yaw_rad: float = 0.0,
-        strategy: str = "centroid",
-        seed: int = 0,
+        grid: int = defaults.GRID,
+        threshold: float = defaults.THRESHOLD,
+        samples_per_candidate: int = defaults.SAMPLES_PER_CANDIDATE,
+        sensor_sigma_m: float = defaults.SENSOR_SIGMA_M,
+        sensor_sigma_yaw_rad: float = defaults.SENSOR_SIGMA_YAW_RAD,
+        actuation_sigma_m: float = defaults.ACTUATION_SIGMA_M,
+        actuation_sigma_yaw_rad: float = defaults.ACTUATION_SIGMA_YAW_RAD,
+        strategy: str = defaults.STRATEGY,
+        seed: int = defaults.SEED,
         exhaustive: bool = False,
         backend: str | None = None,
         progress: ProgressCallback | None = None,
@@ -143,9 +149,7 @@ class Client:
         ``options`` are the other request fields (``support``, ``yaws``, ``alpha``, ``settings``).
         """
         if isinstance(block, (str, Path)):
-            import json
-
-            block = json.loads(Path(block).read_text())
+            block = load_json_file(block, "block")
         request: dict[str, Any] = {
             "tower": _tower_dict(tower),
             "block": block,
@@ -232,6 +236,18 @@ class Client:
             return bool(self.query("cancel", {"id": client_id}, timeout_s=timeout_s).get("cancelled"))
         except StackcauseError:
             return False
+
+
+def load_json_file(path: str | Path, field: str) -> Any:
+    """A JSON file's content; an unreadable or malformed file is an :class:`InvalidInput` naming it."""
+    import json
+
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise InvalidInput(f"cannot read {path}: {exc.strerror}", field=field) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InvalidInput(f"{path} is not valid JSON: {exc}", field=field) from None
 
 
 def _is_json(encoding: Any) -> bool:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from . import geometry
+from . import geometry, plausibility
 from .errors import InvalidInput, InvalidTower
 from .tower import Tower
 
@@ -195,7 +195,8 @@ def condition_observation(tower: Tower, tolerances: Tolerances | None = None, *,
             raise InvalidTower(
                 f"block {names[i]!r} is tilted {tilt_deg[i]:.2f} degrees from lying on one of its faces"
                 + (" (strict: nothing is corrected)" if tol.strict else f"; more than the {tol.tilt_deg:g} degrees "
-                   "that are laid flat as perception noise"),
+                   "that are laid flat as perception noise")
+                + plausibility.quaternion_order_hint(poses[i, 3:7], plausibility.ORDER_HINT_FLAT_DEG),
                 field=f"{field}[{i}].orientation", limit=limit, block=names[i], amount_deg=float(tilt_deg[i]),
             )
     poses[:, 3:7] = np.where(tilt_deg[:, None] > NUMERICAL_EPS_DEG, flat, poses[:, 3:7])

@@ -23,6 +23,10 @@ Coordinator::
     [limits]                    # coordinator.requests.Limits fields
     max_samples = 20000
 
+Every setting is checked by type when the file loads (msgspec against the
+dataclasses below): a mistake names the file, the key and the type expected,
+e.g. ``worker.toml: threads: expected int, got str``. Unknown keys are errors too.
+
 Relative paths inside a file are relative to that file. A ``[zenoh]`` table holds
 zenoh settings by their paths (nested tables or quoted ``"a/b/c"`` keys); they
 win over ``zenoh_config``, and its certificate, key and dictionary file paths
@@ -32,19 +36,23 @@ are relative to the TOML file too.
 from __future__ import annotations
 
 import dataclasses
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+from . import defaults
 from .errors import InvalidInput
+
+ZenohMode = Literal["peer", "client", "router"]
 
 
 @dataclass(frozen=True)
 class WorkerConfig:
-    backend: str = "mujoco"
+    backend: str = defaults.BACKEND
     threads: int = 1
-    mode: str = "peer"
+    mode: ZenohMode = "peer"
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     lease_ms: int | None = None
@@ -57,7 +65,7 @@ class WorkerConfig:
 @dataclass(frozen=True)
 class CoordinatorFileConfig:
     coordinator: Any  # coordinator.service.CoordinatorConfig
-    mode: str = "peer"
+    mode: ZenohMode = "peer"
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     shared_memory: bool | None = None
@@ -92,26 +100,60 @@ def _read(path: Path | None) -> dict[str, Any]:
         raise InvalidInput(f"cannot read {path}: {exc.strerror}", field="config") from None
     except tomllib.TOMLDecodeError as exc:
         raise InvalidInput(f"{path} is not valid TOML: {exc}", field="config") from None
-    if data.get("zenoh_config"):
+    if isinstance(data.get("zenoh_config"), str) and data["zenoh_config"]:
         data["zenoh_config"] = str((Path(path).parent / data["zenoh_config"]).resolve())
     if isinstance(data.get("zenoh"), dict):
         data["zenoh"] = _flatten(data["zenoh"], Path(path).parent)
     return data
 
 
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+_AT = re.compile(r"^(?P<what>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.S)
+
+
+def _build(cls: type, data: dict[str, Any], where: str, file: Path | None, prefix: str = "") -> Any:
+    """``cls(**data)`` with every value checked against the field's type; errors name file, key and type."""
+    import msgspec
+
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise InvalidInput(f"unknown setting {unknown[0]!r} (allowed: {', '.join(sorted(names))})", field=f"{where}.{unknown[0]}")
+        raise InvalidInput(f"unknown setting {unknown[0]!r} in {where} (allowed: {', '.join(sorted(names))})",
+                           field=prefix + unknown[0], **({"file": str(file)} if file else {}))
     try:
-        return cls(**data)
-    except TypeError as exc:
-        raise InvalidInput(str(exc), field=where) from None
+        return msgspec.convert(data, cls, strict=True)
+    except InvalidInput as exc:  # a dataclass's own check (__post_init__)
+        raise InvalidInput(exc.message, field=exc.field, **{**exc.details, **({"file": str(file)} if file else {})}) from None
+    except msgspec.ValidationError as exc:
+        match = _AT.match(str(exc))
+        what, key = (match["what"], match["path"] or "") if match else (str(exc), "")
+        key = re.sub(r"^\.", "", key)
+        what = what.replace("`", "")
+        what = what[:1].lower() + what[1:]
+        if isinstance(data.get(key), str) and "array" in what:
+            what += f' (write a list: {key} = ["{data[key]}"])'
+        raise InvalidInput(what, field=prefix + key if key else where, **({"file": str(file)} if file else {})) from None
+
+
+def _check_worker(conf: WorkerConfig, file: Path | None) -> WorkerConfig:
+    where = {"file": str(file)} if file else {}
+    if conf.threads < 1:
+        raise InvalidInput(f"must be at least 1, got {conf.threads}", field="threads", limit=1, **where)
+    if conf.lease_ms is not None and conf.lease_ms <= 0:
+        raise InvalidInput(f"must be a positive number of milliseconds, got {conf.lease_ms}", field="lease_ms", **where)
+    _check_endpoints(conf.connect, "connect", file)
+    _check_endpoints(conf.listen, "listen", file)
+    return conf
+
+
+def _check_endpoints(endpoints: list[str], key: str, file: Path | None) -> None:
+    for k, endpoint in enumerate(endpoints):
+        if "/" not in endpoint or not endpoint.split("/", 1)[1]:
+            raise InvalidInput(f"{endpoint!r} is not a Zenoh endpoint; write PROTOCOL/ADDRESS, e.g. tcp/10.0.0.1:7447",
+                               field=f"{key}[{k}]", **({"file": str(file)} if file else {}))
 
 
 def load_worker_config(path: Path | None) -> WorkerConfig:
-    return _build(WorkerConfig, _read(path), "worker")
+    return _check_worker(_build(WorkerConfig, _read(path), "the worker settings", path), path)
 
 
 def load_coordinator_config(path: Path | None, default_backend: str | None = None) -> CoordinatorFileConfig:
@@ -120,16 +162,31 @@ def load_coordinator_config(path: Path | None, default_backend: str | None = Non
     from stackcause.coordinator.service import CoordinatorConfig
 
     data = _read(path)
-    dispatch_data = dict(data.pop("dispatch", {}))
+    tables = {}
+    for table in ("dispatch", "limits"):
+        value = data.pop(table, {})
+        if not isinstance(value, dict):
+            raise InvalidInput(f"must be a table ([{table}]), got {type(value).__name__}", field=table,
+                               **({"file": str(path)} if path else {}))
+        tables[table] = dict(value)
     if "default_backend" in data:
-        dispatch_data["default_backend"] = data.pop("default_backend")
+        tables["dispatch"]["default_backend"] = data.pop("default_backend")
     if default_backend:
-        dispatch_data["default_backend"] = default_backend
-    limits = Limits.from_dict(data.pop("limits", {}))
+        tables["dispatch"]["default_backend"] = default_backend
+    dispatch = _build(DispatchConfig, tables["dispatch"], "[dispatch]", path, "dispatch.")
+    limits = _build(Limits, tables["limits"], "[limits]", path, "limits.")
+    for name in dataclasses.fields(Limits):
+        if getattr(limits, name.name) < 1:
+            raise InvalidInput(f"must be at least 1, got {getattr(limits, name.name)}", field=f"limits.{name.name}",
+                               **({"file": str(path)} if path else {}))
     service_fields = {f.name for f in dataclasses.fields(CoordinatorConfig)} - {"dispatch", "limits"}
     service_data = {k: data.pop(k) for k in list(data) if k in service_fields}
-    coordinator = CoordinatorConfig(dispatch=_build(DispatchConfig, dispatch_data, "dispatch"), limits=limits, **service_data)
-    return _build(CoordinatorFileConfig, {"coordinator": coordinator, **data}, "coordinator")
+    service = _build(CoordinatorConfig, service_data, "the coordinator settings", path)
+    coordinator = dataclasses.replace(service, dispatch=dispatch, limits=limits)
+    conf = _build(CoordinatorFileConfig, {"coordinator": None, **data}, "the coordinator settings", path)
+    _check_endpoints(conf.connect, "connect", path)
+    _check_endpoints(conf.listen, "listen", path)
+    return dataclasses.replace(conf, coordinator=coordinator)
 
 
 def zenoh_config(path: str | None, **kwargs: Any) -> Any:

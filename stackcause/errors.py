@@ -45,9 +45,9 @@ class StackcauseError(Exception):
         return body
 
     def __str__(self) -> str:
-        if self.field:
-            return f"{self.field}: {self.message}"
-        return self.message
+        """``file: field: message`` (a ``file`` detail names the file the input came from)."""
+        where = [str(part) for part in (self.details.get("file"), self.field) if part]
+        return ": ".join([*where, self.message])
 
 
 class InvalidInput(StackcauseError):

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from . import geometry
+from . import geometry, plausibility
 from .errors import InvalidTower
 from .physics import BlockBody, Scene
 
@@ -39,7 +39,8 @@ FLAT_TOLERANCE_DEG = 2.0
 which is not observed; observed blocks are laid flat within :class:`stackcause.conditioning.Tolerances`)."""
 
 DEFAULT_FRICTION = 0.5
-MAX_BLOCKS = 64
+MAX_BLOCKS = 32
+"""The most blocks a tower may have: the schema's ``maxItems`` and the coordinator's default ``max_blocks``."""
 MAX_EXTENT_M = 10.0
 MAX_MASS_KG = 1000.0
 MAX_FRICTION = 10.0
@@ -137,12 +138,24 @@ def load_tower(path: str | Path, *, check_physics: bool = True, tolerances: Any 
     try:
         text = path.read_text()
     except OSError as exc:
-        raise InvalidTower(f"cannot read {path}: {exc.strerror}", field="file") from None
+        raise InvalidTower(f"cannot read {path}: {exc.strerror}" + _example_hint(path), field="file") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InvalidTower(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="file") from None
-    return parse_tower(data, check_physics=check_physics, tolerances=tolerances)
+    try:
+        return parse_tower(data, check_physics=check_physics, tolerances=tolerances)
+    except InvalidTower as exc:  # name the file: with several towers, which one
+        raise InvalidTower(exc.message, field=exc.field, **{**exc.details, "file": str(path)}) from None
+
+
+def _example_hint(path: Path) -> str:
+    """For a missing file that is the name of a shipped example: how to get the examples."""
+    from stackcause import examples
+
+    if not path.exists() and path.name in examples.names():
+        return f" (an example of that name ships with stackcause: `stackcause examples --copy DIR` copies them)"
+    return ""
 
 
 def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True, tolerances: Any = None) -> Tower:
@@ -200,12 +213,14 @@ def parse_block(data: Any, *, field: str = "block", require_position: bool = Tru
         if v <= 0:
             raise InvalidTower(f"must be positive, got {v}", field=f"{field}.size[{k}]", limit="> 0")
         if v > MAX_EXTENT_M:
-            raise InvalidTower(f"{v} m is over the limit", field=f"{field}.size[{k}]", limit=MAX_EXTENT_M)
+            raise InvalidTower(f"{v} m is over the limit" + plausibility.oversize_hint(v), field=f"{field}.size[{k}]",
+                               limit=MAX_EXTENT_M)
     mass = _number(data["mass"], f"{field}.mass")
     if mass <= 0:
         raise InvalidTower(f"must be positive, got {mass}", field=f"{field}.mass", limit="> 0")
     if mass > MAX_MASS_KG:
         raise InvalidTower(f"{mass} kg is over the limit", field=f"{field}.mass", limit=MAX_MASS_KG)
+    plausibility.check_size_and_mass(size, mass, field=field)
     position = _vector(data["position"], 3, f"{field}.position") if "position" in data else (0.0, 0.0, 0.0)
     for k, v in enumerate(position):
         if abs(v) > 100.0:
@@ -220,7 +235,8 @@ def parse_block(data: Any, *, field: str = "block", require_position: bool = Tru
         tilt = math.degrees(float(geometry.tilt_from_vertical_rad(q)))
         if not require_position and tilt > FLAT_TOLERANCE_DEG:
             raise InvalidTower(
-                f"the block must lie on one of its faces; it is tilted {tilt:.1f} degrees",
+                f"the block must lie on one of its faces; it is tilted {tilt:.1f} degrees"
+                + plausibility.quaternion_order_hint(q, FLAT_TOLERANCE_DEG),
                 field=f"{field}.orientation",
                 limit=FLAT_TOLERANCE_DEG,
             )

@@ -9,9 +9,31 @@ imported only when a config is built.
 from __future__ import annotations
 
 import json
+import re
 import socket
 from pathlib import Path
 from typing import Any, Sequence
+
+from .errors import InvalidInput
+
+FILE_SETTINGS = (
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/auth/usrpwd/dictionary_file",
+)
+"""Settings that name a file zenoh reads when the session opens: checked first, so a missing one is named."""
+
+CERTIFICATE_HINT = "deploy/make-dev-ca.sh makes a development CA and certificates; deploy/README.md says where they go"
+
+_SOURCE_PATH = re.compile(r"\s*\bat /\S+\.rs:\d+\.?")
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A zenoh error's message without the engine-internal source path it ends with."""
+    return _SOURCE_PATH.sub("", str(exc)).strip()
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -39,26 +61,58 @@ def make_config(
     """
     import zenoh
 
+    where = {"file": str(config_file)} if config_file is not None else {}
     if config_file is not None:
-        conf = zenoh.Config.from_file(str(config_file))
-        file_text = Path(config_file).read_text()
+        try:
+            file_text = Path(config_file).read_text()
+        except OSError as exc:
+            raise InvalidInput(f"cannot read the zenoh config {config_file}: {exc.strerror}", field="zenoh_config") from None
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as exc:
+            raise InvalidInput(f"not a valid zenoh JSON5 config: {zenoh_error_text(exc)}", field="zenoh_config",
+                               **where) from None
     else:
         conf = zenoh.Config()
         file_text = ""
-    conf.insert_json5("mode", json.dumps(mode))
+    settings: list[tuple[str, str]] = [("mode", json.dumps(mode))]
     if listen or not config_file:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        settings.append(("listen/endpoints", json.dumps(list(listen))))
     if connect or not config_file:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        settings.append(("connect/endpoints", json.dumps(list(connect))))
     if "multicast" not in file_text:
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        settings.append(("scouting/multicast/enabled", "false"))
     if lease_ms is not None:
-        conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+        settings.append(("transport/link/tx/lease", str(int(lease_ms))))
     if shared_memory is not None:
-        conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
-    for path, value in (overrides or {}).items():
-        conf.insert_json5(path, json.dumps(value))
+        settings.append(("transport/shared_memory/enabled", json.dumps(bool(shared_memory))))
+    settings.extend((path, json.dumps(value)) for path, value in (overrides or {}).items())
+    for path, value in settings:
+        try:
+            conf.insert_json5(path, value)
+        except zenoh.ZError as exc:
+            raise InvalidInput(f"zenoh refuses {value}: {zenoh_error_text(exc)}", field=path) from None
+    check_files(conf, config_file)
     return conf
+
+
+def check_files(conf: Any, config_file: str | Path | None = None) -> None:
+    """Every certificate, key and password file the config names exists and is readable, or an error names it."""
+    for path in FILE_SETTINGS:
+        try:
+            value = json.loads(conf.get_json(path))
+        except Exception:  # not set in this zenoh version's schema
+            continue
+        if not isinstance(value, str) or not value:
+            continue
+        file = Path(value)
+        try:
+            with open(file, "rb"):
+                pass
+        except OSError as exc:
+            hint = CERTIFICATE_HINT if "tls" in path else "deploy/README.md says how to make the password file"
+            raise InvalidInput(f"{path.rsplit('/', 1)[-1]} {value}: {exc.strerror}; {hint}", field=path,
+                               **({"file": str(config_file)} if config_file is not None else {})) from None
 
 
 def open_session(**kwargs: Any) -> Any:
