@@ -24,6 +24,7 @@ import numpy as np
 
 from . import __version__, defaults
 from .eta import WorkEstimate, format_duration
+from .zenoh_config import open_checked
 from . import config as configfile
 from .errors import StackcauseError
 
@@ -669,7 +670,6 @@ def _naming(config: Path | None) -> Iterator[None]:
 
 def cmd_worker(args: argparse.Namespace) -> int:
     _catch_stop_signals()
-    import zenoh
 
     from stackcause.workers.worker import Worker
 
@@ -686,7 +686,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     with _naming(args.config):
         zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
                                         lease_ms=conf.lease_ms, shared_memory=conf.shared_memory, overrides=conf.zenoh)
-    with zenoh.open(zconf) as session:
+        session = open_checked(zconf, conf.zenoh_config)
+    with session:
         worker = Worker(session, backend, threads=threads, backend_options=conf.backend_options).start()
         print(f"worker {worker.worker_id}: backend {backend}, {threads} thread(s)", file=sys.stderr, flush=True)
         if args.parent_pid is not None:
@@ -700,7 +701,6 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     _catch_stop_signals()
-    import zenoh
 
     from stackcause.coordinator.service import CoordinatorService
 
@@ -715,7 +715,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     with _naming(args.config):
         zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
                                         shared_memory=conf.shared_memory, overrides=conf.zenoh)
-    with zenoh.open(zconf) as session:
+        session = open_checked(zconf, conf.zenoh_config)
+    with session:
         service = CoordinatorService(session, conf.coordinator).start()
         where = ", ".join(listen or connect)
         print(f"coordinator serving stackcause/api/v1 on {where} (default backend "
@@ -729,12 +730,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_router(args: argparse.Namespace) -> int:
     _catch_stop_signals()
-    import zenoh
 
-    from .zenoh_config import make_config
+    from .zenoh_config import make_config, open_checked
 
     listen = args.listen or ([] if args.config else ["tcp/0.0.0.0:7447"])
-    with zenoh.open(make_config(mode="router", listen=listen, config_file=args.config)):
+    with open_checked(make_config(mode="router", listen=listen, config_file=args.config), args.config):
         print(f"zenoh router listening on {', '.join(listen) or 'the endpoints in ' + str(args.config)}",
               file=sys.stderr, flush=True)
         _wait_for_signal()

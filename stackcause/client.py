@@ -49,11 +49,11 @@ class Client:
         if session is None:
             import zenoh
 
-            from .zenoh_config import zenoh_error_text
+            from .zenoh_config import open_checked, zenoh_error_text
 
             endpoints = [connect] if isinstance(connect, str) else list(connect or [])
             try:
-                session = zenoh.open(make_config(mode=mode, connect=endpoints, config_file=config_file))
+                session = open_checked(make_config(mode=mode, connect=endpoints, config_file=config_file), config_file)
             except zenoh.ZError as exc:
                 raise CoordinatorUnreachable(
                     f"cannot reach a coordinator at {', '.join(endpoints) or 'the configured endpoints'}: "

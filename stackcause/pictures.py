@@ -1,11 +1,15 @@
 """Pictures people would rather look at: towers, and towers coloured by risk.
 
 matplotlib with the Agg backend (no display needed), imported only when a
-picture is drawn.
+picture is drawn (the CLI prints its answer first). A block named after a
+colour ("red", "lightblue", "green_2") is drawn in that colour; when any block's
+name is not a colour, a legend names the blocks. Every picture is saved with a
+tight bounding box, so no legend or label is cut off.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -22,6 +26,68 @@ def _pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def name_colour(name: str) -> str | None:
+    """The CSS colour a block's name gives ("red", "Light Blue", "green_2", "block-yellow"), or None."""
+    from matplotlib import colors
+
+    words = [w for w in re.split(r"[^a-z]+", name.lower()) if w]
+    for candidate in ("".join(words), *words):
+        if len(candidate) > 1 and candidate in colors.CSS4_COLORS:
+            return candidate
+    return None
+
+
+def block_colours(names: Sequence[str]) -> tuple[list[Any], bool]:
+    """A colour per block: its name's colour, else one of a palette not used by a name.
+
+    The second value says whether every colour came from a name (no legend needed)."""
+    plt = _pyplot()
+    from matplotlib import colors
+
+    named = [name_colour(n) for n in names]
+    taken = {colors.to_hex(c) for c in named if c is not None}
+    palette = [c for c in (plt.get_cmap("tab10")(i) for i in range(10)) if colors.to_hex(c) not in taken]
+    out: list[Any] = []
+    k = 0
+    for c in named:
+        if c is None:
+            c = palette[k % len(palette)]
+            k += 1
+        out.append(c)
+    return out, all(c is not None for c in named)
+
+
+def _text_colour(colour: Any) -> str:
+    from matplotlib import colors
+
+    r, g, b = colors.to_rgb(colour)
+    return "white" if 0.299 * r + 0.587 * g + 0.114 * b < 0.45 else "black"
+
+
+def _tidy_side_axes(ax: Any, outlines: list[np.ndarray]) -> None:
+    """A side view at least half as wide as it is tall, with few ticks, so labels never collide."""
+    from matplotlib.ticker import MaxNLocator
+
+    pts = np.vstack(outlines) * 100
+    x_lo, x_hi = float(pts[:, 0].min()), float(pts[:, 0].max())
+    z_hi = float(pts[:, 1].max())
+    width = max(x_hi - x_lo, 0.5 * z_hi) * 1.15
+    centre = 0.5 * (x_lo + x_hi)
+    ax.set_xlim(centre - width / 2, centre + width / 2)
+    ax.set_ylim(-0.03 * z_hi - 0.2, z_hi * 1.05)
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=4, steps=[1, 2, 2.5, 5, 10]))
+    ax.yaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight", pad_inches=0.15)
+    plt.close(fig)
+    return path
 
 
 def block_outlines_xz(tower: Tower) -> list[np.ndarray]:
@@ -49,18 +115,32 @@ def draw_tower(
     colours: Sequence[Any] | None = None,
     labels: Sequence[str] | None = None,
     highlight: int | None = None,
+    legend: bool | None = None,
 ) -> None:
-    plt = _pyplot()
-    cmap = plt.get_cmap("tab10")
-    colours = colours or [cmap(i % 10) for i in range(tower.n_blocks)]
-    for i, poly in enumerate(block_outlines_xz(tower)):
-        ax_side.fill(poly[:, 0] * 100, poly[:, 1] * 100, facecolor=colours[i], edgecolor="black",
-                     linewidth=2.0 if i == highlight else 0.8, alpha=0.9)
+    """Side (x-z) and top (x-y) views. Colours default to the blocks' names (:func:`block_colours`); the legend
+    (default: when some name is not a colour and there are no labels) names each block; ``highlight`` is hatched."""
+    names = [b.name for b in tower.blocks]
+    if colours is None:
+        colours, all_named = block_colours(names)
+        if legend is None:
+            legend = not all_named and not labels
+    outlines = block_outlines_xz(tower)
+    handles = []
+    for i, poly in enumerate(outlines):
+        patch = ax_side.fill(poly[:, 0] * 100, poly[:, 1] * 100, facecolor=colours[i], edgecolor="black",
+                             linewidth=2.0 if i == highlight else 0.8, alpha=0.9,
+                             hatch="//" if i == highlight else None,
+                             label=names[i] + (" (placed)" if i == highlight else ""))[0]
+        handles.append(patch)
         if labels:
             c = poly.mean(axis=0) * 100
-            ax_side.text(c[0], c[1], labels[i], ha="center", va="center", fontsize=7)
+            ax_side.text(c[0], c[1], labels[i], ha="center", va="center", fontsize=7, color=_text_colour(colours[i]))
     ax_side.axhline(0, color="saddlebrown", linewidth=3)
     ax_side.set_aspect("equal")
+    _tidy_side_axes(ax_side, outlines)
+    if legend:
+        ax_side.legend(handles=handles[::-1], fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                       borderaxespad=0.0, frameon=False)
     ax_side.set_xlabel("x (cm)")
     ax_side.set_ylabel("z (cm)")
     ax_side.set_title("side view")
@@ -68,7 +148,8 @@ def draw_tower(
         for i, poly in enumerate(block_outlines_xy(tower)):
             closed = np.vstack([poly, poly[:1]]) * 100
             ax_top.fill(closed[:, 0], closed[:, 1], facecolor=colours[i], edgecolor="black",
-                        alpha=0.35 + 0.6 * (i + 1) / tower.n_blocks, linewidth=0.8)
+                        alpha=0.35 + 0.6 * (i + 1) / tower.n_blocks, linewidth=2.0 if i == highlight else 0.8,
+                        hatch="//" if i == highlight else None)
         ax_top.set_aspect("equal")
         ax_top.set_xlabel("x (cm)")
         ax_top.set_ylabel("y (cm)")
@@ -112,7 +193,7 @@ def explanation_picture(episode: dict[str, Any], answer: dict[str, Any], path: s
             axw = fig.add_subplot(grid[0, 1 + col])
             w = picture[world]
             tower = Tower(tuple(b.with_pose(np.array(p)) for b, p in zip(blocks, w["final"])))
-            draw_tower(axw, None, tower, labels=[b.name for b in blocks], highlight=len(blocks) - 1)
+            draw_tower(axw, None, tower, labels=[b.name for b in blocks], highlight=len(blocks) - 1, legend=False)
             start = Tower(tuple(b.with_pose(np.array(p)) for b, p in zip(blocks, w["initial"])))
             for poly in block_outlines_xz(start):
                 closed = np.vstack([poly, poly[:1]]) * 100
@@ -122,11 +203,7 @@ def explanation_picture(episode: dict[str, Any], answer: dict[str, Any], path: s
     summary = answer.get("summary", "")
     fig.suptitle("\n".join(_wrap(summary, 150)[:3]), fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.88))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _wrap(text: str, width: int) -> list[str]:
@@ -192,9 +269,7 @@ def placement_picture(tower: Tower, answer: dict[str, Any], path: str | Path, ti
     ax_heat.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, fontsize=7, frameon=False)
 
     placed = placement_tower(tower, answer)
-    cmap_t = plt.get_cmap("tab10")
-    colours = [cmap_t(i % 10) for i in range(tower.n_blocks)] + ["red"]
-    draw_tower(ax_side, ax_top, placed, colours, highlight=placed.n_blocks - 1)
+    draw_tower(ax_side, ax_top, placed, highlight=placed.n_blocks - 1, legend=True)
     ax_top.plot(chosen["x"] * 100, chosen["y"] * 100, marker="x", color="black", markersize=8)
     lo, hi = chosen["ci"]
     what = "chosen" if answer["cleared"] else "NO candidate cleared; best"
@@ -204,17 +279,13 @@ def placement_picture(tower: Tower, answer: dict[str, Any], path: str | Path, ti
         f"{answer.get('rollouts_simulated', answer['rollouts'])} rollouts, {'adaptive' if answer['adaptive'] else 'exhaustive'})"
     )
     fig.tight_layout(rect=(0, 0, 1, 0.94))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def stability_picture(tower: Tower, answer: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
     """Side and top view with each block coloured by its probability of falling."""
     plt = _pyplot()
-    fig, (ax_side, ax_top) = plt.subplots(1, 2, figsize=(9, 4.5))
+    fig, (ax_side, ax_top) = plt.subplots(1, 2, figsize=(9, 4.5), layout="constrained")
     p_fell = [b["p_fell"] for b in answer["blocks"]]
     cmap = plt.get_cmap("RdYlGn_r")
     colours = [cmap(p) for p in p_fell]
@@ -225,8 +296,4 @@ def stability_picture(tower: Tower, answer: dict[str, Any], path: str | Path, ti
                  f"({answer['samples']} samples, {answer['backend']})")
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 1))
     fig.colorbar(sm, ax=[ax_side, ax_top], label="P(block falls)", shrink=0.8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from . import geometry, plausibility
-from .errors import InvalidTower
+from .errors import InvalidInput, InvalidTower, LimitExceeded
 from .physics import BlockBody, Scene
 
 FLAT_TOLERANCE_DEG = 2.0
@@ -145,8 +145,8 @@ def load_tower(path: str | Path, *, check_physics: bool = True, tolerances: Any 
         raise InvalidTower(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="file") from None
     try:
         return parse_tower(data, check_physics=check_physics, tolerances=tolerances)
-    except InvalidTower as exc:  # name the file: with several towers, which one
-        raise InvalidTower(exc.message, field=exc.field, **{**exc.details, "file": str(path)}) from None
+    except InvalidInput as exc:  # name the file: with several towers, which one
+        raise type(exc)(exc.message, field=exc.field, **{**exc.details, "file": str(path)}) from None
 
 
 def _example_hint(path: Path) -> str:
@@ -154,7 +154,7 @@ def _example_hint(path: Path) -> str:
     from stackcause import examples
 
     if not path.exists() and path.name in examples.names():
-        return f" (an example of that name ships with stackcause: `stackcause examples --copy DIR` copies them)"
+        return " (an example of that name ships with stackcause: `stackcause examples --copy DIR` copies them)"
     return ""
 
 
@@ -177,7 +177,7 @@ def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True, 
     if not blocks_data:
         raise InvalidTower("a tower needs at least one block", field=f"{field}.blocks")
     if len(blocks_data) > MAX_BLOCKS:
-        raise InvalidTower(
+        raise LimitExceeded(
             f"has {len(blocks_data)} blocks; the limit is {MAX_BLOCKS}", field=f"{field}.blocks", limit=MAX_BLOCKS
         )
     blocks = tuple(parse_block(b, field=f"{field}.blocks[{i}]") for i, b in enumerate(blocks_data))

@@ -92,8 +92,15 @@ def make_config(
             conf.insert_json5(path, value)
         except zenoh.ZError as exc:
             raise InvalidInput(f"zenoh refuses {value}: {zenoh_error_text(exc)}", field=path) from None
-    check_files(conf, config_file)
     return conf
+
+
+def open_checked(conf: Any, config_file: str | Path | None = None) -> Any:
+    """``zenoh.open(conf)`` after :func:`check_files`, so a missing certificate or password file is named."""
+    import zenoh
+
+    check_files(conf, config_file)
+    return zenoh.open(conf)
 
 
 def check_files(conf: Any, config_file: str | Path | None = None) -> None:
@@ -116,6 +123,4 @@ def check_files(conf: Any, config_file: str | Path | None = None) -> None:
 
 
 def open_session(**kwargs: Any) -> Any:
-    import zenoh
-
-    return zenoh.open(make_config(**kwargs))
+    return open_checked(make_config(**kwargs), kwargs.get("config_file"))

@@ -25,7 +25,7 @@ def test_unknown_settings_are_named(tmp_path):
     p.write_text('backend = "mujoco"\nthreds = 2\n')
     with pytest.raises(InvalidInput) as info:
         config.load_worker_config(p)
-    assert info.value.field == "worker.threds"
+    assert info.value.field == "threds" and info.value.details["file"] == str(p)
     p.write_text('[dispatch]\njob_timeout = 3\n')
     with pytest.raises(InvalidInput) as info:
         config.load_coordinator_config(p)

@@ -7,13 +7,16 @@ from stackcause.coordinator import dispatch as d
 from stackcause.coordinator.plans import StabilityPlan
 from stackcause.coordinator.requests import StabilityRequest
 from stackcause.errors import Busy, NoWorkers
+from stackcause.noise import SensorNoise
 from stackcause.physics import RolloutOutcomes
 
 from .towers import aligned
 
 
 def plan(samples=100, job_rollouts=10):
-    return StabilityPlan(StabilityRequest(tower=aligned(2), samples=samples, seed=3), job_rollouts=job_rollouts)
+    noisy = SensorNoise(0.001, 0.001)  # with noise every sample is its own rollout (without, one rollout decides)
+    return StabilityPlan(StabilityRequest(tower=aligned(2), samples=samples, seed=3, sensor_noise=noisy),
+                         job_rollouts=job_rollouts)
 
 
 def outcomes_for(job, fell_every=3):

@@ -24,6 +24,8 @@ from stackcause.errors import InvalidInput, LimitExceeded, MalformedPayload, NoW
 
 from .towers import aligned, column
 
+NOISE = {"sigma_x_m": 0.0005, "sigma_y_m": 0.0005}  # a noisy query runs every sample (without noise: one)
+
 pytestmark = pytest.mark.farm
 
 NOISY5 = {"samples": 300, "seed": 42, "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
@@ -68,7 +70,8 @@ def test_plain_zenoh_client_with_msgpack_and_json(farm):
     conf.insert_json5("scouting/multicast/enabled", "false")
     tower = {"blocks": [{"name": "a", "size": [0.05, 0.05, 0.05], "mass": 0.1, "position": [0, 0, 0.025]}]}
     with zenoh.open(conf) as session:
-        replies = list(session.get("stackcause/api/v1/stability", payload=msgpack.packb({"tower": tower, "samples": 10})))
+        replies = list(session.get("stackcause/api/v1/stability", payload=msgpack.packb({"tower": tower, "samples": 10,
+                                                                                          "sensor_noise": NOISE})))
         assert len(replies) == 1 and replies[0].ok is not None
         answer = msgpack.unpackb(replies[0].ok.payload.to_bytes())
         assert answer["p_stable"] == 1.0 and answer["samples"] == 10
@@ -76,7 +79,7 @@ def test_plain_zenoh_client_with_msgpack_and_json(farm):
         replies = list(
             session.get(
                 "stackcause/api/v1/stability",
-                payload=json.dumps({"tower": tower, "samples": 12}),
+                payload=json.dumps({"tower": tower, "samples": 12, "sensor_noise": NOISE}),
                 encoding=zenoh.Encoding.APPLICATION_JSON,
             )
         )

@@ -25,7 +25,7 @@ from stackcause.coordinator.dispatch import DispatchConfig
 from stackcause import Client, protocol
 from stackcause.errors import Busy
 
-from .towers import aligned, column
+from .towers import column
 
 pytestmark = pytest.mark.farm
 
@@ -109,7 +109,9 @@ requests = st.one_of(
     st.sampled_from([{"samples": 10**9}, {"samples": 0}, {"extra": 1}, {"v": 2}, {"seed": -5}]).map(
         lambda extra: ("map", {**VALID, **extra})
     ),
-    st.integers(33, 80).map(lambda n: ("map", {"tower": aligned(n).to_dict() if n <= 64 else {"blocks": [1] * n}})),
+    st.integers(33, 80).map(lambda n: ("map", {"tower": {"blocks": [{"name": f"b{k}", "size": [0.05, 0.05, 0.05],
+                                                                     "mass": 0.1, "position": [0, 0, 0.025 + 0.05 * k]}
+                                                                    for k in range(n)]} if n <= 64 else {"blocks": [1] * n}})),
     st.just(("map", {"tower": {"blocks": [{"name": "a", "size": [0.05] * 3, "mass": 0.1, "position": [0, 0, 0.5]}]}})),
     st.just(("json", "{\"tower\": NaN}")),
     st.just(("bytes", b"")),
@@ -163,7 +165,8 @@ def test_the_fuzz_ran_a_thousand_requests_and_the_coordinator_still_answers(sess
     assert fuzz_count["n"] >= 1000
     reply = send(session, msgpack.packb(VALID))
     assert reply.ok is not None
-    assert msgpack.unpackb(reply.ok.payload.to_bytes())["samples"] == 20
+    answer = msgpack.unpackb(reply.ok.payload.to_bytes())
+    assert answer["deterministic"] and answer["samples"] == 1  # VALID has no noise: one rollout decides
 
 
 def test_fifty_concurrent_clients_are_answered_or_refused_as_busy(farm):
