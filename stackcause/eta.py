@@ -35,23 +35,18 @@ class WorkEstimate:
         phase.total += max(0, int(units))
 
     def start(self, name: str, now: float) -> None:
-        """Work on phase ``name`` begins (time since the last reading goes to the phase that was running)."""
-        self._charge(now)
+        """Work on phase ``name`` begins at ``now``."""
         self.current = name
+        self.last_t = now
 
     def advance(self, name: str, units: int, now: float) -> None:
-        """``units`` more of phase ``name`` are done at time ``now``."""
-        if self.current != name:
-            self._charge(now)
-            self.current = name
-        self._charge(now)
+        """``units`` more of phase ``name`` are done at ``now``: the time since the last reading was theirs."""
         phase = self.phases[name]
-        phase.done = min(phase.total, phase.done + units)
-
-    def _charge(self, now: float) -> None:
-        if self.current is not None and self.last_t is not None:
-            self.phases[self.current].seconds += max(0.0, now - self.last_t)
+        if self.last_t is not None:
+            phase.seconds += max(0.0, now - self.last_t)
         self.last_t = now
+        self.current = name
+        phase.done = min(phase.total, phase.done + units)
 
     def remaining_s(self) -> float | None:
         """Seconds left at the measured rates; None until some rate is known."""

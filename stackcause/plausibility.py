@@ -77,10 +77,8 @@ def check_size_and_mass(size: Sequence[float], mass: float, *, field: str) -> No
 
 def oversize_hint(value: float) -> str:
     """For a size over the limit: what it would be in centimetres or millimetres."""
-    for scale, unit in _SIZE_UNITS[1:]:
-        if value * scale <= 1.0:
-            return f"; sizes are in metres: if this is {unit}, write {value * scale:g}"
-    return ""
+    readings = [f"{unit} {value * scale:g}" for scale, unit in _SIZE_UNITS[1:] if value * scale <= 10.0]
+    return f"; sizes are in metres (read as {' or as '.join(readings)} m)" if readings else ""
 
 
 def quaternion_order_hint(q_xyzw: Sequence[float], flat_tolerance_deg: float) -> str:
