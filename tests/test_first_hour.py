@@ -24,7 +24,6 @@ from stackcause.config import load_coordinator_config, load_worker_config
 from stackcause.coordinator.embedded import EmbeddedFarm
 from stackcause.coordinator.requests import Limits, parse_stability
 from stackcause.errors import (
-    BackendUnavailable,
     FarmError,
     InvalidInput,
     InvalidTower,
