@@ -278,15 +278,19 @@ def test_sizes_in_centimetres_or_millimetres_and_masses_in_grams_get_a_unit_hint
 def test_a_scalar_first_quaternion_gets_an_order_hint():
     yaw = np.radians(30.0)
     wxyz = [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
-    with pytest.raises(InvalidTower) as info:
-        parse_block({**CUBE, "orientation": wxyz}, field="b")
-    message = info.value.message
-    assert "tilted" in message and "[x, y, z, w] (scalar last)" in message and "a yaw of 30.0 degrees" in message
-    assert "[0, 0, 0.2588, 0.9659]" in message
-    block = parse_block({**CUBE, "orientation": [0, 0, 0.2588, 0.9659]})
-    assert block.orientation_xyzw[3] == pytest.approx(0.9659, abs=1e-3)
+    # an observed block (conditioning refuses the tilt) and a commanded one (the parser does)
+    with pytest.raises(InvalidTower) as observed:
+        parse_tower({"blocks": [{**CUBE, "orientation": wxyz}]})
+    with pytest.raises(InvalidTower) as commanded:
+        parse_block({"size": CUBE["size"], "mass": 0.1, "orientation": wxyz}, field="block", require_position=False)
+    for info in (observed, commanded):
+        message = info.value.message
+        assert "tilted" in message and "[x, y, z, w] (scalar last)" in message, message
+        assert "a yaw of 30.0 degrees" in message and "[0, 0, 0.2588, 0.9659]" in message, message
+    tower = parse_tower({"blocks": [{**CUBE, "orientation": [0, 0, 0.2588, 0.9659]}]})
+    assert tower.blocks[0].orientation_xyzw[3] == pytest.approx(0.9659, abs=1e-3)
     with pytest.raises(InvalidTower) as info:  # tilted in both orders: no hint
-        parse_block({**CUBE, "orientation": [0.2, 0.2, 0.0, 0.9592]}, field="b")
+        parse_tower({"blocks": [{**CUBE, "orientation": [0.2, 0.2, 0.0, 0.9592]}]})
     assert "scalar last" not in info.value.message
 
 
