@@ -1,0 +1,4 @@
+# An observed position of a named block, in the frame of the request's tower.
+
+string name
+geometry_msgs/Point position
