@@ -36,6 +36,7 @@ PACKAGE_DIR = Path(__file__).resolve().parent / PACKAGE
 UPSTREAM_TYPES = (
     "builtin_interfaces/msg/Time",
     "std_msgs/msg/Header",
+    "std_msgs/msg/String",  # not used; hashed as a check against the upstream value
     "geometry_msgs/msg/Point",
     "geometry_msgs/msg/Quaternion",
     "geometry_msgs/msg/Pose",

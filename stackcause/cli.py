@@ -162,7 +162,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--backend", default=None, help="default backend for queries that name none")
     p.add_argument("--config", type=Path, default=None, metavar="FILE", help="coordinator TOML config")
+    p.add_argument("--ros", action="store_true", help="also serve the ROS 2 services and actions over rmw_zenoh "
+                   "(docs/ros2.md; the --ros-* options below)")
+    _ros_arguments(p)
     p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("ros", help="serve the ROS 2 services and actions over rmw_zenoh for a coordinator (docs/ros2.md)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", required=True,
+                   help="the Zenoh router (or coordinator) the ROS 2 robots and the coordinator share")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE", help="zenoh JSON5 config (TLS, credentials)")
+    _ros_arguments(p)
+    p.set_defaults(func=cmd_ros)
 
     p = sub.add_parser("router", help="run a Zenoh router for several machines")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
@@ -178,6 +188,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("backends", help="list the physics backends the installed plugins provide")
     p.set_defaults(func=cmd_backends)
     return parser
+
+
+def _ros_arguments(p: argparse.ArgumentParser) -> None:
+    import os
+
+    domain = os.environ.get("ROS_DOMAIN_ID", "0")
+    p.add_argument("--ros-domain-id", type=int, default=int(domain) if domain.isdigit() else 0, metavar="N",
+                   help="ROS_DOMAIN_ID of the robots (default: $ROS_DOMAIN_ID or 0)")
+    p.add_argument("--ros-node-name", default="stackcause", metavar="NAME", help="the ROS node's name (default stackcause)")
+    p.add_argument("--ros-namespace", default="/", metavar="NS", help="the ROS node's namespace (default /)")
+    p.add_argument("--ros-table-frame", default="table", metavar="FRAME",
+                   help="the frame of the tower format: z up, the table top at z = 0 (default table)")
+    p.add_argument("--ros-frame", action="append", default=[], metavar="NAME=x,y,z[,yaw|,qx,qy,qz,qw]",
+                   help="another frame ROS requests may use: its pose in the table frame (repeatable)")
+
+
+def _ros_config(args: argparse.Namespace) -> Any:
+    from stackcause.ros.frames import Frames, parse_frame
+    from stackcause.ros.shell import RosConfig
+
+    frames = Frames(args.ros_table_frame, dict(parse_frame(spec) for spec in args.ros_frame))
+    return RosConfig(domain_id=args.ros_domain_id, node_name=args.ros_node_name, namespace=args.ros_namespace,
+                     frames=frames)
 
 
 def _farm_arguments(p: argparse.ArgumentParser) -> None:
@@ -568,15 +601,45 @@ def cmd_serve(args: argparse.Namespace) -> int:
         listen = ["tcp/127.0.0.1:7447"]
     zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
                                     shared_memory=conf.shared_memory, overrides=conf.zenoh)
+    ros_config = _ros_config(args) if args.ros else None
     with zenoh.open(zconf) as session:
         service = CoordinatorService(session, conf.coordinator).start()
         where = ", ".join(listen or connect)
         print(f"coordinator serving stackcause/api/v1 on {where} (default backend "
               f"{conf.coordinator.dispatch.default_backend})", file=sys.stderr, flush=True)
+        shell = _start_ros_shell(session, ros_config) if ros_config is not None else None
         try:
             _wait_for_signal()
         finally:
+            if shell is not None:
+                shell.close()
             service.close()
+    return 0
+
+
+def _start_ros_shell(session: Any, config: Any) -> Any:
+    from stackcause.ros.shell import RosShell
+
+    shell = RosShell(session, config).start()
+    print(f"ROS 2 node {shell._base} (domain {config.domain_id}) serving: {', '.join(sorted(shell.endpoints))}",
+          file=sys.stderr, flush=True)
+    return shell
+
+
+def cmd_ros(args: argparse.Namespace) -> int:
+    """The ROS shell on its own: a Zenoh client of the router the robots and the coordinator share."""
+    _catch_stop_signals()
+    import zenoh
+
+    from .zenoh_config import make_config
+
+    config = _ros_config(args)
+    with zenoh.open(make_config(mode="client", connect=args.connect, config_file=args.zenoh_config)) as session:
+        shell = _start_ros_shell(session, config)
+        try:
+            _wait_for_signal()
+        finally:
+            shell.close()
     return 0
 
 

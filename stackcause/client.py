@@ -168,11 +168,12 @@ class Client:
         return self.query("status", {})
 
     def query(self, name: str, request: dict[str, Any], *, progress: ProgressCallback | None = None,
-              timeout_s: float | None = None) -> dict[str, Any]:
+              timeout_s: float | None = None, client_id: str | None = None) -> dict[str, Any]:
         """Send one request and wait for its answer (or raise its error).
 
         If the answer does not come in time (``timeout_s``, default the client's) or the wait is interrupted,
-        the query is cancelled on the coordinator, so the farm does not keep working for nobody."""
+        the query is cancelled on the coordinator, so the farm does not keep working for nobody. ``client_id``
+        (default a random UUID) is the id another thread can :meth:`cancel` the query by."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
         import zenoh
 
@@ -199,7 +200,7 @@ class Client:
                     else:
                         box["error"] = StackcauseError(text)
 
-        client_id = uuid.uuid4().hex  # lets this client cancel the query if it stops waiting
+        client_id = client_id or uuid.uuid4().hex  # lets this client cancel the query if it stops waiting
         selector = protocol.api_key(name) + f"?id={client_id}" + (";progress=true" if progress is not None else "")
         started = time.monotonic()
         self.session.get(

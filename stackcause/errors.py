@@ -5,6 +5,7 @@
     │   │                            (``field`` names where, ``limit`` the rule)
     │   ├── MalformedPayload         the bytes are not MessagePack/JSON at all
     │   ├── InvalidTower             a tower file is malformed or physically impossible
+    │   ├── UnknownFrame             a ROS pose is in a frame with no transform to the table frame
     │   └── LimitExceeded            a sample count, grid or payload is over a configured limit
     ├── UnknownQuery                 no such query name on the API
     ├── BackendError
@@ -60,6 +61,10 @@ class MalformedPayload(InvalidInput):
 
 class InvalidTower(InvalidInput):
     code = "invalid_tower"
+
+
+class UnknownFrame(InvalidInput):
+    code = "unknown_frame"
 
 
 class LimitExceeded(InvalidInput):
