@@ -212,9 +212,12 @@ class RosShell:
             next(self._entity_ids), rmw.PUBLISHER, f"{base}/feedback", feedback_type, feedback_hash, rmw.TOPIC_QOS)))
         status_hash = self.itf.hash(GOAL_STATUS_ARRAY)
         action.status_key = rmw.data_key(self.config.domain_id, f"{base}/status", GOAL_STATUS_ARRAY, status_hash)
-        # transient local, as rmw_zenoh does it: an advanced publisher whose cache late subscribers query
+        # Transient local, as rmw_zenoh does it: an advanced publisher whose cache late subscribers query.
+        # Sequence numbers (miss detection) rather than timestamps order the cache, so the session needs no
+        # timestamping: the coordinator's session configuration stays as it is.
         action.status_publisher = zenoh.ext.declare_advanced_publisher(
-            self.session, action.status_key, cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+            self.session, action.status_key, cache=zenoh.ext.CacheConfig(max_samples=1),
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(), publisher_detection=True)
         self._declared.append(action.status_publisher)
         self._declared.append(self.session.liveliness().declare_token(self.node.entity_token(
             next(self._entity_ids), rmw.PUBLISHER, f"{base}/status", GOAL_STATUS_ARRAY, status_hash,
