@@ -441,3 +441,43 @@ def test_an_invalid_goal_is_aborted_with_the_reason(ros, messages_dir):
     finally:
         for c in (send, result, cancel):
             c.close()
+
+
+def test_explanation_goal(ros, messages_dir):
+    """design.md's 1-D toy (examples/episode_toy.json) as a typed goal: the release error is the top cause."""
+    import numpy as np
+
+    send, result, cancel = _action_clients(ros, messages_dir, "explain", "Explain")
+    try:
+        goal = {
+            "tower": {"header": {"frame_id": "table"},
+                      "blocks": [dict(_block("base", 0.0, 0.02), size={"x": 0.04, "y": 0.04, "z": 0.04})]},
+            "sensor_noise": {"sigma_x_m": 0.003}, "actuation_noise": {"sigma_x_m": 0.006},
+            "block": {"name": "placed", "size": {"x": 0.04, "y": 0.04, "z": 0.04}, "mass_kg": 0.1, "friction": 0.5},
+            "command": {"position": {"x": 0.008}, "orientation": {"w": 1.0}}, "fell": True,
+            "has_release_pose": True, "release_pose": {"position": {"x": 0.03}, "orientation": {"w": 1.0}},
+            "release_sigma_m": 0.0005, "final_tolerance_m": 0.01, "samples": 40, "grid": 0, "given_standing": True,
+            "seed": 0, "backend": "",
+        }
+        goal_id = np.frombuffer(os.urandom(16), dtype=np.uint8).copy()
+        assert send.call(**_build(send, None, {"goal_id": {"uuid": goal_id}, "goal": goal})).accepted
+        outcome = result.call(**_build(result, None, {"goal_id": {"uuid": goal_id}}))
+        assert outcome.status == 4, outcome
+        res = outcome.result
+        assert res.success, res.error
+        assert res.top_cause == "actuation" and res.causes[0].variable == "actuation"
+        assert res.causes[0].pn.p > 0.9 and res.causes[0].pns.samples > 0
+        assert "released" in res.summary and res.accepted == 40
+    finally:
+        for c in (send, result, cancel):
+            c.close()
+
+
+def test_domain_node_name_and_namespace_are_configurable(farm):
+    config = RosConfig(domain_id=3, node_name="planner", namespace="/robot1")
+    with RosShell(farm.session, config) as other:
+        keys = other.endpoints
+        assert keys["/robot1/planner/stability"].startswith("3/robot1/planner/stability/stackcause_interfaces::srv::dds_::Stability_/RIHS01_")
+        assert "/robot1/planner/place/_action/send_goal" in keys
+        tokens = [str(r.ok.key_expr) for r in farm.session.liveliness().get("@ros2_lv/3/**", timeout=2.0) if r.ok]
+        assert f"@ros2_lv/3/{other._zid}/0/0/NN/%/%robot1/planner" in tokens
