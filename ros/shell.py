@@ -155,17 +155,26 @@ class RosShell:
                 pass
         self._declared.clear()
         with self._lock:
-            goals = list(self._goals.values())
-        for goal in goals:  # nobody will hear the rest: stop the farm's work for them
-            if goal.status not in TERMINAL:
-                self._pool.submit(self.client.cancel, goal.client_id)
-        self._pool.shutdown(wait=True, cancel_futures=False)
+            running = [g for g in self._goals.values() if g.status not in TERMINAL]
+        # Nobody will hear the rest: stop the farm's work for them (on threads of their own, not the pool's,
+        # which the running goals occupy), so the goals end and the pool can be joined.
+        cancels = [threading.Thread(target=self.client.cancel, args=(g.client_id,), daemon=True) for g in running]
+        for thread in cancels:
+            thread.start()
+        for thread in cancels:
+            thread.join(timeout=5.0)
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
     def __enter__(self) -> "RosShell":
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    @property
+    def node_fq_name(self) -> str:
+        """The node's fully qualified name, e.g. ``/stackcause``; its services are under it."""
+        return self._base
 
     @property
     def endpoints(self) -> dict[str, str]:

@@ -621,7 +621,7 @@ def _start_ros_shell(session: Any, config: Any) -> Any:
     from stackcause.ros.shell import RosShell
 
     shell = RosShell(session, config).start()
-    print(f"ROS 2 node {shell._base} (domain {config.domain_id}) serving: {', '.join(sorted(shell.endpoints))}",
+    print(f"ROS 2 node {shell.node_fq_name} (domain {config.domain_id}) serving: {', '.join(sorted(shell.endpoints))}",
           file=sys.stderr, flush=True)
     return shell
 

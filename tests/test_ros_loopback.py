@@ -481,3 +481,43 @@ def test_domain_node_name_and_namespace_are_configurable(farm):
         assert "/robot1/planner/place/_action/send_goal" in keys
         tokens = [str(r.ok.key_expr) for r in farm.session.liveliness().get("@ros2_lv/3/**", timeout=2.0) if r.ok]
         assert f"@ros2_lv/3/{other._zid}/0/0/NN/%/%robot1/planner" in tokens
+
+
+def test_closing_the_shell_cancels_its_running_goals_on_the_farm(farm):
+    """A shell that stops leaves no query running for nobody (raw rmw_zenoh requests, no SDK)."""
+    import numpy as np
+
+    itf = load_interfaces()
+    shell = RosShell(farm.session, RosConfig(domain_id=9)).start()
+    try:
+        key = shell.endpoints["/stackcause/place/_action/send_goal"]
+        goal = itf.deserialize(itf.serialize(itf.new("stackcause_interfaces/action/Place_Goal"),
+                                             "stackcause_interfaces/action/Place_Goal"), "stackcause_interfaces/action/Place_Goal")
+        goal.tower.header.frame_id = "table"
+        block = itf.new("stackcause_interfaces/msg/Block", name="base", mass_kg=0.1, friction=0.5)
+        block.size.x = block.size.y = block.size.z = 0.05
+        block.pose.position.z, block.pose.orientation.w = 0.025, 1.0
+        goal.tower.blocks = [block]
+        goal.block.size.x = goal.block.size.y = goal.block.size.z = 0.05
+        goal.block.mass_kg, goal.block.friction, goal.block.name = 0.1, 0.5, "placed"
+        goal.sensor_noise.sigma_x_m = goal.actuation_noise.sigma_x_m = 0.003
+        goal.grid, goal.threshold, goal.samples_per_candidate, goal.strategy = 9, 0.9, 500, "centroid"
+        goal.exhaustive, goal.given_standing = True, True
+        request = itf.new("stackcause_interfaces/action/Place_SendGoal_Request",
+                          goal_id=itf.new("unique_identifier_msgs/msg/UUID", uuid=np.arange(16, dtype=np.uint8)),
+                          goal=goal)
+        payload = itf.serialize(request, "stackcause_interfaces/action/Place_SendGoal_Request")
+        attachment = rmw.Attachment(1, time.time_ns(), bytes(16)).to_bytes()
+        replies = list(farm.session.get(key, payload=payload, attachment=attachment, timeout=10.0))
+        answer = itf.deserialize(replies[0].ok.payload.to_bytes(), "stackcause_interfaces/action/Place_SendGoal_Response")
+        assert answer.accepted
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and shell.client.status()["queries_active"] == 0:
+            time.sleep(0.05)
+        assert shell.client.status()["queries_active"] == 1
+    finally:
+        shell.close()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and shell.client.status()["queries_active"]:
+        time.sleep(0.1)
+    assert shell.client.status()["queries_active"] == 0
