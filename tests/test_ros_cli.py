@@ -9,8 +9,6 @@ import time
 
 import pytest
 
-pytest.importorskip("rosbags")
-
 from stackcause.ros import rmw  # noqa: E402
 from stackcause.ros.interfaces import load_interfaces  # noqa: E402
 from stackcause.zenoh_config import free_tcp_endpoint, make_config  # noqa: E402

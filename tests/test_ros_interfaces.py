@@ -8,8 +8,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rosbags")
-
 from stackcause.ros.interfaces import PACKAGE_DIR, load_interfaces, read_package  # noqa: E402
 
 # Upstream hashes as ROS generated them. Build-farm type descriptions (share/<pkg>/**/<Type>.json in the

@@ -20,8 +20,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rosbags")
-sdk = pytest.importorskip("zenoh_ros2_sdk")
+import zenoh_ros2_sdk as sdk  # noqa: E402  (the [ros-test] extra, installed by ./dev)
 
 from stackcause.coordinator.embedded import EmbeddedFarm  # noqa: E402
 from stackcause.ros import rmw  # noqa: E402
