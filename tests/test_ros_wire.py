@@ -87,7 +87,7 @@ def test_bad_attachments_are_named(data):
 
 
 def test_cdr_payloads_byte_exact(tmp_path):
-        from stackcause.ros.interfaces import load_interfaces
+    from stackcause.ros.interfaces import load_interfaces
 
     pkg = tmp_path / "example_interfaces"
     (pkg / "srv").mkdir(parents=True)
