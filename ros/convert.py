@@ -14,7 +14,6 @@ import re
 import time
 from typing import Any
 
-import numpy as np
 
 from stackcause.errors import InvalidInput, StackcauseError
 
