@@ -6,7 +6,7 @@ import pytest
 
 from stackcause.errors import UnknownFrame
 from stackcause.ros import rmw
-from stackcause.ros.frames import Frames, Transform, parse_frame, yaw_and_tilt
+from stackcause.ros.frames import Frames, parse_frame, yaw_and_tilt
 
 STRING = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
 ADD_TWO_INTS = "RIHS01_e118de6bf5eeb66a2491b5bda11202e7b68f198d6f67922cf30364858239c81a"
@@ -118,4 +118,3 @@ def test_frames_transform_and_refuse_unknown_ones():
     assert err.value.field == "tower.header.frame_id" and err.value.code == "unknown_frame"
     with pytest.raises(UnknownFrame, match="is empty"):
         frames.to_table("", "tower.header.frame_id")
-    assert isinstance(Transform(), Transform)
