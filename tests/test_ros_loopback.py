@@ -209,7 +209,7 @@ def test_status_call(ros):
     ({"frame_id": "camera_link"}, "unknown_frame", "tower.header.frame_id"),
     ({"mass_kg": 0.0}, "invalid_tower", "tower.blocks[1].mass_kg"),
     ({"samples": 10**9}, "limit_exceeded", "samples"),
-    ({"backend": "nosuch"}, "no_workers", "backend"),  # what the API says (docs/api.md)
+    ({"backend": "nosuch"}, "unknown_backend", "backend"),  # what the API says (docs/api.md)
 ])
 def test_bad_stability_requests_get_a_ros_level_error(ros, change, code, field):
     client = _client(ros, f"{NODE}/stability", "stackcause_interfaces/srv/Stability")
