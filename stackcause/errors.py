@@ -6,6 +6,13 @@
     │   ├── MalformedPayload         the bytes are not MessagePack/JSON at all
     │   ├── InvalidTower             a tower file is malformed or physically impossible
     │   ├── UnknownFrame             a ROS pose is in a frame with no transform to the table frame
+    │   ├── InvalidCatalog           a block catalogue (perception) is malformed or inconsistent
+    │   ├── InvalidCamera            a camera file has impossible intrinsics or extrinsics
+    │   ├── PerceptionError          an image or marker list cannot be turned into a tower
+    │   │   ├── UnknownMarker        a marker seen is on no catalogue block and not on the table board
+    │   │   ├── BlockNotSeen         no marker of a catalogue block is seen (occluded, out of view)
+    │   │   ├── MarkersDisagree      two markers of one block put it in different places
+    │   │   └── NoTableBoard         no table board in view and no camera-to-table transform given
     │   └── LimitExceeded            a sample count, grid or payload is over a configured limit
     ├── UnknownQuery                 no such query name on the API
     ├── BackendError
@@ -69,6 +76,34 @@ class UnknownFrame(InvalidInput):
 
 class LimitExceeded(InvalidInput):
     code = "limit_exceeded"
+
+
+class InvalidCatalog(InvalidInput):
+    code = "invalid_catalog"
+
+
+class InvalidCamera(InvalidInput):
+    code = "invalid_camera"
+
+
+class PerceptionError(InvalidInput):
+    code = "perception_failed"
+
+
+class UnknownMarker(PerceptionError):
+    code = "unknown_marker"
+
+
+class BlockNotSeen(PerceptionError):
+    code = "block_not_seen"
+
+
+class MarkersDisagree(PerceptionError):
+    code = "markers_disagree"
+
+
+class NoTableBoard(PerceptionError):
+    code = "no_table_board"
 
 
 class UnknownQuery(StackcauseError):
