@@ -62,13 +62,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(metavar="COMMAND")
 
     p = sub.add_parser("predict", help="probability that each tower stands, P(Y | z0, do(A=NULL))")
-    p.add_argument("towers", nargs="+", type=Path, metavar="TOWER.json")
+    p.add_argument("towers", nargs="+", type=Path, metavar="TOWER.json|IMAGE.png",
+                   help="tower files, or images / marker-pose files perceived with --camera and --catalog")
     p.add_argument("--samples", type=int, default=defaults.SAMPLES,
                    help=f"Monte Carlo samples of the true state (default {defaults.SAMPLES})")
     p.add_argument("--seed", type=int, default=defaults.SEED)
-    p.add_argument("--sensor-sigma", type=float, default=defaults.SENSOR_SIGMA_M, metavar="METRES",
-                   help="standard deviation of every block's observed x and y (default 0: no noise, deterministic)")
-    p.add_argument("--sensor-sigma-yaw", type=float, default=defaults.SENSOR_SIGMA_YAW_RAD, metavar="RADIANS")
+    p.add_argument("--sensor-sigma", type=float, default=None, metavar="METRES",
+                   help="standard deviation of every block's observed x and y (default 0: no noise, deterministic; "
+                        "for an image, the camera file's measured sensor_noise)")
+    p.add_argument("--sensor-sigma-yaw", type=float, default=None, metavar="RADIANS")
+    _perception_arguments(p, required=False)
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="one JSON object per tower per line")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
@@ -91,16 +94,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_explain)
 
     p = sub.add_parser("place", help="where should the next block go? P(stands | z0, do(A=a)) over a grid on the top face")
-    p.add_argument("tower", type=Path, metavar="TOWER.json")
-    p.add_argument("--block", type=Path, required=True, metavar="BLOCK.json", help="the next block: size, mass, friction")
+    p.add_argument("tower", type=Path, metavar="TOWER.json|IMAGE.png",
+                   help="a tower file, or an image / marker-pose file perceived with --camera and --catalog")
+    p.add_argument("--block", type=Path, required=True, metavar="BLOCK.json|NAME",
+                   help="the next block: a file with size, mass, friction, or (with --catalog) a catalogue block's name")
     p.add_argument("--grid", type=int, default=defaults.GRID,
                    help=f"N x N candidate positions on the top face (default {defaults.GRID})")
     p.add_argument("--threshold", type=float, default=defaults.THRESHOLD,
                    help=f"P(stable) a candidate must reach (default {defaults.THRESHOLD:g})")
     p.add_argument("--samples-per-candidate", type=int, default=defaults.SAMPLES_PER_CANDIDATE, metavar="N",
                    help=f"per-candidate cap (default {defaults.SAMPLES_PER_CANDIDATE})")
-    p.add_argument("--sensor-sigma", type=float, default=defaults.SENSOR_SIGMA_M, metavar="METRES",
-                   help="standard deviation of every block's observed x and y (default 0: no noise)")
+    p.add_argument("--sensor-sigma", type=float, default=None, metavar="METRES",
+                   help="standard deviation of every block's observed x and y (default 0: no noise; for an image, "
+                        "the camera file's measured sensor_noise)")
+    p.add_argument("--sensor-sigma-yaw", type=float, default=None, metavar="RADIANS")
     p.add_argument("--actuation-sigma", type=float, default=defaults.ACTUATION_SIGMA_M, metavar="METRES",
                    help="standard deviation of the executed placement's x and y (default 0: no noise)")
     p.add_argument("--support", default=None, metavar="NAME", help="place on this block (default: the highest top)")
@@ -119,7 +126,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
                    help="heatmap of P(stable) over the grid beside the tower with the block at the chosen pose")
+    _perception_arguments(p, required=False)
     p.set_defaults(func=cmd_place)
+
+    p = sub.add_parser("perceive", help="the tower in a camera image (ArUco/AprilTag markers) or in a list of marker poses")
+    p.add_argument("source", type=Path, metavar="IMAGE.png|MARKERS.json",
+                   help="an image, or marker poses another detector estimated (docs/perception.md)")
+    _perception_arguments(p, required=True)
+    p.add_argument("--out", type=Path, default=None, metavar="TOWER.json", help="write the perceived tower (the tower format)")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+                   help="the image with the detections and the reconstruction, beside the reconstructed tower")
+    p.add_argument("--json", action="store_true", help="print the reconstruction as one JSON object")
+    p.set_defaults(func=cmd_perceive)
+
 
     p = sub.add_parser("demo", help="the tour on one tower: stability, placement heatmap, a failed placement explained")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for the pictures (default out/demo)")
@@ -238,6 +257,70 @@ def _ros_config(args: argparse.Namespace) -> Any:
                      frames=frames)
 
 
+def _perception_arguments(p: argparse.ArgumentParser, required: bool) -> None:
+    g = p.add_argument_group("perception (an image or marker poses instead of a tower file; docs/perception.md)")
+    g.add_argument("--camera", type=Path, default=None, required=required, metavar="CAMERA.json",
+                   help="intrinsics, distortion, and table_from_camera or the table board")
+    g.add_argument("--catalog", type=Path, default=None, required=required, metavar="BLOCKS.json",
+                   help="the block catalogue: sizes, masses, colours, markers")
+    g.add_argument("--absent", nargs="+", default=[], metavar="NAME",
+                   help="catalogue blocks that are not in view (otherwise a block not seen is an error)")
+    g.add_argument("--ignore-unknown", action="store_true", help="ignore markers on no catalogue block (default: an error)")
+    g.add_argument("--max-residual-px", type=float, default=None, metavar="PX",
+                   help="how far (rms) a resting block may be from its markers' corners (default 3)")
+    g.add_argument("--agreement-px", type=float, default=None, metavar="PX",
+                   help="how far one block's markers may disagree in the image (default 3)")
+    g.add_argument("--tilt-tolerance", type=float, default=None, metavar="DEGREES",
+                   help="conditioning: largest tilt laid flat (default 5)")
+    g.add_argument("--position-tolerance", type=float, default=None, metavar="METRES",
+                   help="conditioning: largest gap, overlap or interpenetration corrected (default 0.01)")
+
+
+def _perception_options(args: argparse.Namespace, extra_absent: Sequence[str] = ()) -> Any:
+    from .conditioning import Tolerances
+    from .perception import ReconstructionOptions
+
+    tol = {k: v for k, v in (("tilt_deg", args.tilt_tolerance), ("position_m", args.position_tolerance)) if v is not None}
+    opt = {k: v for k, v in (("max_residual_px", args.max_residual_px), ("agreement_px", args.agreement_px))
+           if v is not None}
+    return ReconstructionOptions(absent=tuple(args.absent) + tuple(n for n in extra_absent if n not in args.absent),
+                                 ignore_unknown=args.ignore_unknown, conditioning=Tolerances(**tol), **opt)
+
+
+def _observed(path: Path, args: argparse.Namespace, extra_absent: Sequence[str] = ()) -> tuple[Any, Any]:
+    """The tower in ``path``: a tower file as written, or an image / marker-pose file perceived (and the perception)."""
+    from .perception.detection import is_perception_input
+    from .tower import load_tower
+
+    if not is_perception_input(path):
+        return load_tower(path), None
+    if args.camera is None or args.catalog is None:
+        raise StackcauseError(f"{path} is an image or marker-pose file: give --camera CAMERA.json and --catalog "
+                              "BLOCKS.json to perceive it", field="camera")
+    from .perception import load_camera, load_catalog, perceive
+
+    seen = perceive(path, load_camera(args.camera), load_catalog(args.catalog), _perception_options(args, extra_absent))
+    return seen.tower, seen
+
+
+def _sensor_sigmas(args: argparse.Namespace, seen: Any, default_m: float,
+                   default_yaw_rad: float = 0.0) -> tuple[float, float, str]:
+    """The sensor noise a query uses: as given, else an image's camera's measured noise, else the default."""
+    noise = seen.camera.sensor_noise if seen is not None and seen.camera is not None else None
+    xy = args.sensor_sigma if args.sensor_sigma is not None else (
+        max(noise.sigma_x_m, noise.sigma_y_m) if noise is not None else default_m)
+    yaw = args.sensor_sigma_yaw if args.sensor_sigma_yaw is not None else (
+        noise.sigma_yaw_rad if noise is not None else default_yaw_rad)
+    source = "as given" if args.sensor_sigma is not None else ("the camera file's measured sensor_noise"
+                                                               if noise is not None else "the default")
+    return xy, yaw, source
+
+
+def _perceived_text(path: Path, seen: Any, sigmas: tuple[float, float, str]) -> str:
+    return (f"{path}: perceived {seen.tower.n_blocks} blocks ({seen.reconstruction.view.source}); sensor noise "
+            f"{sigmas[0] * 1000:.2f} mm, {sigmas[1]:.4f} rad ({sigmas[2]})")
+
+
 def _farm_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default=None, help="physics backend (default: the coordinator's, mujoco)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -331,23 +414,26 @@ def pictures_available() -> bool:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from .tower import load_tower
-
     _require_pictures(args)
-    towers = [(path, load_tower(path)) for path in args.towers]  # fail fast on a bad file
+    towers = [(path, *_observed(path, args)) for path in args.towers]  # fail fast on a bad file or image
     with _client(args) as client:
-        for k, (path, tower) in enumerate(towers):
+        for k, (path, tower, seen) in enumerate(towers):
+            sigma_m, sigma_yaw, source = _sensor_sigmas(args, seen, defaults.SENSOR_SIGMA_M, defaults.SENSOR_SIGMA_YAW_RAD)
+            if seen is not None and not args.json:
+                print(_perceived_text(path, seen, (sigma_m, sigma_yaw, source)), flush=True)
             with _progress(str(path)) as bar:
                 answer = client.stability(
                     tower,
                     samples=args.samples,
                     seed=args.seed,
-                    sensor_sigma_m=args.sensor_sigma,
-                    sensor_sigma_yaw_rad=args.sensor_sigma_yaw,
+                    sensor_sigma_m=sigma_m,
+                    sensor_sigma_yaw_rad=sigma_yaw,
                     backend=args.backend,
                     progress=bar,
                 )
             answer = {"tower": str(path), **answer}
+            if seen is not None:
+                answer["perception"] = seen.reconstruction.to_dict()
             draw = None
             if args.plot is not None:
                 target = args.plot if len(towers) == 1 else args.plot.with_name(f"{args.plot.stem}-{k + 1}{args.plot.suffix}")
@@ -387,13 +473,27 @@ def cmd_explain(args: argparse.Namespace) -> int:
 def cmd_place(args: argparse.Namespace) -> int:
     from stackcause.coordinator.placement import format_placement
 
-    from .tower import load_tower
-
     from .client import load_json_file
 
     _require_pictures(args)
-    tower = load_tower(args.tower)  # fail fast on a bad file, before a farm starts
-    block = load_json_file(args.block, "block")
+    block_name = None
+    if args.catalog is not None and not args.block.is_file():
+        from .perception import load_catalog
+
+        catalog = load_catalog(args.catalog)
+        if str(args.block) not in catalog.names:
+            raise StackcauseError(f"--block {args.block}: neither a file nor a block of {args.catalog} "
+                                  f"({', '.join(catalog.names)})", field="block")
+        spec = catalog.block_named(str(args.block))
+        block_name = spec.name
+        block = {"name": spec.name, "size": list(spec.size_m), "mass": spec.mass_kg, "friction": spec.friction}
+    else:
+        block = load_json_file(args.block, "block")
+    # the block to place is not in the tower: a catalogue block named by --block is not looked for in the image
+    tower, seen = _observed(args.tower, args, extra_absent=(block_name,) if block_name else ())
+    sigma_m, sigma_yaw, source = _sensor_sigmas(args, seen, defaults.SENSOR_SIGMA_M, defaults.SENSOR_SIGMA_YAW_RAD)
+    if seen is not None and not args.json:
+        print(_perceived_text(args.tower, seen, (sigma_m, sigma_yaw, source)), flush=True)
     options: dict[str, Any] = {}
     if args.support is not None:
         options["support"] = args.support
@@ -407,16 +507,46 @@ def cmd_place(args: argparse.Namespace) -> int:
         with _progress(str(args.tower)) as bar:
             answer = client.placement(
                 tower, block, grid=args.grid, threshold=args.threshold, samples_per_candidate=args.samples_per_candidate,
-                sensor_sigma_m=args.sensor_sigma, actuation_sigma_m=args.actuation_sigma, strategy=args.strategy,
-                seed=args.seed, exhaustive=args.exhaustive, backend=args.backend, progress=bar, **options,
+                sensor_sigma_m=sigma_m, sensor_sigma_yaw_rad=sigma_yaw, actuation_sigma_m=args.actuation_sigma,
+                strategy=args.strategy, seed=args.seed, exhaustive=args.exhaustive, backend=args.backend, progress=bar,
+                **options,
             )
     answer = {"tower": str(args.tower), **answer}
+    if seen is not None:
+        answer["perception"] = seen.reconstruction.to_dict()
     draw = None
     if args.plot is not None:
         from .pictures import placement_picture
 
         draw = functools.partial(placement_picture, tower, answer, args.plot, title=args.tower.name)
     _emit(answer, args.json, format_placement(answer), draw)
+    return 0
+
+
+def cmd_perceive(args: argparse.Namespace) -> int:
+    """Detect, reconstruct and condition the tower in one image (or marker-pose file); write it as a tower file."""
+    from .perception import load_camera, load_catalog, perceive
+
+    camera, catalog = load_camera(args.camera), load_catalog(args.catalog)
+    seen = perceive(args.source, camera, catalog, _perception_options(args))
+    out: dict[str, Any] = {"source": str(args.source), **seen.to_dict()}
+    if args.out is not None:
+        tower = {"description": f"perceived from {args.source.name} by stackcause perceive", **seen.tower.to_dict()}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(tower, indent=1) + "\n")
+        out["out"] = str(args.out)
+    if args.plot is not None:
+        from .perception.pictures import perception_picture
+
+        out["plot"] = str(perception_picture(seen, args.plot, title=f"{args.source.name}: {seen.tower.n_blocks} blocks"))
+    if args.json:
+        print(json.dumps(out), flush=True)
+        return 0
+    print(f"{args.source}: " + seen.reconstruction.text(), flush=True)
+    if "out" in out:
+        print(f"  tower: {out['out']}")
+    if "plot" in out:
+        print(f"  picture: {out['plot']}")
     return 0
 
 

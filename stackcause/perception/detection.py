@@ -55,10 +55,11 @@ class Perception:
     """A reconstruction and what it was made from (for pictures and reports)."""
 
     reconstruction: Reconstruction
-    camera: Camera
+    camera: Camera | None
     detections: tuple[Detection, ...] = ()
     image: np.ndarray | None = None  # RGB
     source: str = ""
+    catalog: Catalog | None = None
 
     @property
     def tower(self) -> Any:
@@ -179,7 +180,7 @@ def perceive_image(image: np.ndarray | str | Path, camera: Camera, catalog: Cata
                  MarkerSighting(d.key, (), d.corners_px) for d in labelled if d.role != "board"]
     view = View(table_from_camera, how, k.pixels_per_radian)
     reconstruction = reconstruct(sightings, catalog, view, options, board)
-    return Perception(reconstruction, camera, labelled, image, source)
+    return Perception(reconstruction, camera, labelled, image, source, catalog)
 
 
 def perceive_marker_poses(markers: MarkerPoseList | str | Path, camera: Camera | None, catalog: Catalog,
@@ -198,11 +199,23 @@ def perceive_marker_poses(markers: MarkerPoseList | str | Path, camera: Camera |
     else:
         raise NoTableBoard("marker poses in the camera frame need the camera's table_from_camera, or the table board's "
                            "markers among them and the board in the camera file", field="camera")
-    view = View(table_from_camera, how, None)
+    sightings = list(markers.sightings)
+    pixels_per_radian = None
+    if markers.frame == "camera" and camera is not None:
+        # Another detector's marker pose is least certain along the line of sight, as the corners it came from
+        # are: fit blocks to the rays to the corners the poses imply, weighted as pixels of this camera.
+        index = catalog.marker_index()
+        pixels_per_radian = camera.intrinsics.pixels_per_radian
+        sightings = [_with_rays(s, index[s.key][1].side_m) if s.key in index else s for s in sightings]
+    view = View(table_from_camera, how, pixels_per_radian)
     board = camera.board if camera is not None else None
-    reconstruction = reconstruct(list(markers.sightings), catalog, view, options, board)
-    return Perception(reconstruction, camera, (), None, source) if camera is not None else Perception(
-        reconstruction, Camera(Intrinsics(1, 1, 1.0, 1.0, 0.5, 0.5)), (), None, source)
+    reconstruction = reconstruct(sightings, catalog, view, options, board)
+    return Perception(reconstruction, camera, (), None, source, catalog)
+
+
+def _with_rays(s: MarkerSighting, side_m: float) -> MarkerSighting:
+    corners = s.candidates[0].camera_from_marker.apply(marker_corners(side_m))
+    return MarkerSighting(s.key, s.candidates, s.corners_px, corners / np.linalg.norm(corners, axis=1, keepdims=True))
 
 
 def perceive(source: str | Path | np.ndarray | MarkerPoseList, camera: Camera, catalog: Catalog,

@@ -12,21 +12,24 @@
    table frame. Among the candidates that explain the corners about as well as the best, the
    reconstruction takes for each block the combination whose markers agree best, and, for a block
    seen by one marker, the candidate that lies flattest (blocks rest on faces).
-3. **Fuse.** The markers of one block must agree within ``agreement_m`` and ``agreement_deg``
-   (:class:`~stackcause.errors.MarkersDisagree` names them otherwise: a marker on another face than
-   the catalogue says, or a block split in two); their block poses are averaged and, where the
-   corners' viewing rays are known (from an image), the block's pose is fitted to all its corners at
-   once (least squares on the rays).
-4. **Order and condition.** Blocks are listed bottom to top by the height of their lowest point and
-   the observed tower is conditioned (:func:`stackcause.conditioning.condition_observation`): laid
-   flat, pushed apart, re-seated; its corrections are reported, and beyond the tolerances it refuses.
-5. **Refine.** Where the rays are known, each conditioned block's x, y and yaw are fitted to its
-   corners once more, with the block resting flat at its seated height: a marker's distance along the
-   line of sight is the least certain thing a camera measures, and a block resting on a known support
-   no longer needs it. A block whose corners a resting block cannot explain within ``max_residual_px``
-   is refused: it leans on something, or its catalogue entry is wrong. The refined tower is
-   conditioned again and is the answer; what rests on what comes from its contact patches
-   (:func:`stackcause.equilibrium.supports`).
+3. **Fuse.** The markers of one block must agree: their block poses within ``agreement_deg`` and,
+   without rays, ``agreement_m``; with the corners' viewing rays known (an image, or marker poses in
+   the camera frame), the block's pose (6 degrees of freedom) is fitted to all its corners' rays at once
+   and every marker must lie within ``agreement_px`` of that fit.
+   :class:`~stackcause.errors.MarkersDisagree` names the markers otherwise (a marker on another face or
+   position than the catalogue says, or two blocks carrying one block's markers).
+4. **Order.** Blocks are listed bottom to top by the height of their lowest point.
+5. **Rest.** With rays, each block, bottom to top, is laid flat and moved along its line of sight to
+   rest on the highest top under its footprint (or the table), and its x, y and yaw are fitted to its
+   corners' rays there. A marker's distance along the line of sight is the least certain thing a camera
+   measures (a 3 cm marker seen 30 px wide puts it a few millimetres off), and a block resting on a
+   known support no longer needs it. Whether a block may be laid flat and seated is judged by the rays:
+   a block whose corners a resting block cannot explain within ``max_residual_px`` is refused (it leans
+   on something, rests on a block not seen, or its catalogue entry is wrong).
+6. **Condition.** The tower is conditioned (:func:`stackcause.conditioning.condition_observation`): laid
+   flat, pushed apart, re-seated, its corrections reported; beyond the tolerances it refuses. Without
+   rays (marker poses in the table frame) this is where tilts and heights are corrected. What rests on
+   what comes from the answer's contact patches (:func:`stackcause.equilibrium.supports`).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .. import geometry
-from ..conditioning import ConditionedTower, Tolerances, condition_observation
+from ..conditioning import ConditionedTower, Tolerances, condition_observation, lay_flat
 from ..errors import BlockNotSeen, MarkersDisagree, NoTableBoard, PerceptionError, UnknownMarker
 from ..tower import Block, Tower
 from .camera import TableBoard
@@ -48,11 +51,15 @@ from .frames import Transform, fit_rigid, mean_rotation, rotation_about_z, rotat
 from .markers import MarkerSighting
 
 DEFAULT_AGREEMENT_M = 0.015
-DEFAULT_AGREEMENT_DEG = 15.0
+DEFAULT_AGREEMENT_DEG = 20.0
+DEFAULT_AGREEMENT_PX = 3.0
 DEFAULT_MAX_RESIDUAL_PX = 3.0
 AMBIGUITY_FACTOR = 4.0  # candidates within this factor of the best reprojection error (plus the slack) stay in
 AMBIGUITY_SLACK_PX = 0.5
 MAX_COMBINATIONS = 256
+TIE_FACTOR = 1.25  # pose hypotheses of one block whose resting residuals are this close explain the view equally well
+TIE_SLACK_PX = 0.3
+AMBIGUOUS_M = 0.005  # tied hypotheses closer than this are the same answer
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,7 @@ class ReconstructionOptions:
 
     agreement_m: float = DEFAULT_AGREEMENT_M
     agreement_deg: float = DEFAULT_AGREEMENT_DEG
+    agreement_px: float = DEFAULT_AGREEMENT_PX
     absent: tuple[str, ...] = ()
     ignore_unknown: bool = False
     conditioning: Tolerances = field(default_factory=Tolerances)
@@ -88,8 +96,9 @@ class PerceivedBlock:
     disagreement_m: float = 0.0  # largest distance between the block poses its markers give
     disagreement_deg: float = 0.0
     residual_px: float | None = None  # RMS of its corners against the answer's block, from an image
-    refined_m: float = 0.0  # how far the refinement moved it
-    refined_deg: float = 0.0
+    tilt_deg: float = 0.0  # how far from lying on a face its fused observation was
+    moved_m: float = 0.0  # how far it is from its fused observation in the answer (resting, conditioned)
+    turned_deg: float = 0.0
     rests_on: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
@@ -100,7 +109,7 @@ class PerceivedBlock:
             "observed_position": [round(float(v), 6) for v in self.observed_pose[:3]],
             "observed_orientation": [round(float(v), 6) for v in self.observed_pose[3:]],
             "disagreement_mm": round(self.disagreement_m * 1000, 3), "disagreement_deg": round(self.disagreement_deg, 3),
-            "refined_mm": round(self.refined_m * 1000, 3), "refined_deg": round(self.refined_deg, 3),
+            "tilt_seen_deg": round(self.tilt_deg, 3), "moved_mm": round(self.moved_m * 1000, 3), "turned_deg": round(self.turned_deg, 3),
             "rests_on": list(self.rests_on),
         }
         if self.residual_px is not None:
@@ -225,7 +234,7 @@ def reconstruct(sightings: Sequence[MarkerSighting], catalog: Catalog, view: Vie
                                   field="absent", block=name)
 
     # 2.-3. One pose per block, fused from its markers.
-    fused: list[tuple[BlockSpec, Transform, float, float, list[tuple[MarkerSighting, MarkerSpec]]]] = []
+    fused: list[tuple[BlockSpec, list[Transform], float, float, list[tuple[MarkerSighting, MarkerSpec]]]] = []
     for spec in catalog.blocks:
         seen = by_block[spec.name]
         if not seen:
@@ -233,53 +242,131 @@ def reconstruct(sightings: Sequence[MarkerSighting], catalog: Catalog, view: Vie
         pose, dist_m, ang_deg = _fuse_block(spec, seen, view, opt)
         fused.append((spec, pose, dist_m, ang_deg, seen))
 
-    # 4. Order bottom to top and condition.
-    def bottom(item: tuple[BlockSpec, Transform, Any, Any, Any]) -> float:
-        spec, pose = item[0], item[1]
+    # 4. Order bottom to top; 5. with rays, rest every block on its support along its line of sight.
+    def bottom(item: tuple[BlockSpec, list[Transform], Any, Any, Any]) -> float:
+        spec, pose = item[0], item[1][0]
         return float(pose.translation_m[2] - 0.5 * np.abs(pose.rotation[2, :]) @ np.array(spec.size_m))
 
     fused.sort(key=bottom)
-    observation = Tower(tuple(spec.block(tuple(pose.translation_m), tuple(pose.quaternion())) for spec, pose, *_ in fused))
-    conditioned = condition_observation(observation, opt.conditioning, field="perceived.blocks")
-    tower = conditioned.tower
-
-    # 5. Refine on the rays, resting.
-    residuals: list[float | None] = [None] * tower.n_blocks
-    refined_m = np.zeros(tower.n_blocks)
-    refined_deg = np.zeros(tower.n_blocks)
+    observation = Tower(tuple(spec.block(tuple(poses[0].translation_m), tuple(poses[0].quaternion()))
+                              for spec, poses, *_ in fused))
     have_rays = view.pixels_per_radian is not None and all(s.bearings_camera is not None for *_, seen in fused
                                                          for s, _ in seen)
+    perceived = observation
+    if have_rays and opt.refine:
+        # Tilts and heights seen from one view are judged by the rays below (max_residual_px), not by the
+        # conditioning's tolerances: a single small marker's tilt and distance are the least certain things it gives.
+        rested, chosen = _rest_on_rays([(f[0], f[1], f[4]) for f in fused], observation, view)
+        observation = observation.with_poses(np.array([np.concatenate([f[1][k].translation_m, f[1][k].quaternion()])
+                                                       for f, k in zip(fused, chosen)]))
+        perceived = observation.with_poses(rested)
+    conditioned = condition_observation(perceived, opt.conditioning, field="perceived.blocks")
+    tower = conditioned.tower
+
+    residuals: list[float | None] = [None] * tower.n_blocks
     if have_rays:
-        poses = tower.poses.copy()
-        for i, (spec, _, _, _, seen) in enumerate(fused):
-            start = Transform.from_pose(poses[i, :3], poses[i, 3:7])
-            best = _fit_resting(spec, seen, view, start) if opt.refine else start
-            refined_m[i] = float(np.linalg.norm(best.translation_m[:2] - start.translation_m[:2]))
-            refined_deg[i] = math.degrees(rotation_angle_rad(best.rotation, start.rotation))
-            poses[i, :3], poses[i, 3:7] = best.translation_m, best.quaternion()
-        if opt.refine:
-            tower = condition_observation(tower.with_poses(poses), opt.conditioning, field="perceived.blocks").tower
         for i, (spec, _, _, _, seen) in enumerate(fused):
             pose = Transform.from_pose(tower.poses[i, :3], tower.poses[i, 3:7])
-            residuals[i] = float(np.sqrt(np.mean(_ray_residuals(spec, seen, view, pose) ** 2)) * view.pixels_per_radian
-                                 * math.sqrt(3.0))
+            residuals[i] = _rms_px(_ray_residuals(spec, seen, view, pose), view)
             if residuals[i] > opt.max_residual_px:
                 raise PerceptionError(
                     f"block {spec.name!r} resting where the tower puts it would show its markers {residuals[i]:.1f} px rms "
-                    f"from where they are seen (limit {opt.max_residual_px:g} px): it leans on something, or its "
-                    "catalogue entry (size, marker faces and positions) is wrong", field="perceived.blocks",
-                    block=spec.name, residual_px=residuals[i], limit=opt.max_residual_px)
+                    f"from where they are seen (limit {opt.max_residual_px:g} px): it leans on something, rests on a "
+                    "block not seen, or its catalogue entry (size, marker faces and positions) is wrong",
+                    field="perceived.blocks", block=spec.name, residual_px=residuals[i], limit=opt.max_residual_px)
 
     from ..equilibrium import supports
 
     names = [b.name for b in tower.blocks]
     rests = [tuple("table" if j is None else names[j] for j in s) for s in supports(tower)]
-    blocks = tuple(
-        PerceivedBlock(spec.name, tuple(f"{s.key} ({m.face})" for s, m in seen), observation.poses[i], tower.poses[i],
-                       dist_m, ang_deg, residuals[i], float(refined_m[i]), float(refined_deg[i]), rests[i])
-        for i, (spec, _, dist_m, ang_deg, seen) in enumerate(fused))
+    blocks = []
+    for i, (spec, _, dist_m, ang_deg, seen) in enumerate(fused):
+        moved = float(np.linalg.norm(tower.poses[i, :3] - observation.poses[i, :3]))
+        turned = math.degrees(rotation_angle_rad(geometry.quat_to_matrix(tower.poses[i, 3:7]),
+                                                 geometry.quat_to_matrix(observation.poses[i, 3:7])))
+        tilt = math.degrees(float(geometry.tilt_from_vertical_rad(observation.poses[i, 3:7])))
+        blocks.append(PerceivedBlock(spec.name, tuple(f"{s.key} ({m.face})" for s, m in seen), observation.poses[i],
+                                     tower.poses[i], dist_m, ang_deg, residuals[i], tilt, moved, turned, rests[i]))
     ignored = tuple(str(s.key) for s in unknown)
-    return Reconstruction(tower, observation, conditioned, blocks, view, tuple(opt.absent), ignored)
+    return Reconstruction(tower, observation, conditioned, tuple(blocks), view, tuple(opt.absent), ignored)
+
+
+def _rest_on_rays(blocks: list[tuple[BlockSpec, list[Transform], list[tuple[MarkerSighting, MarkerSpec]]]],
+                  observation: Tower, view: View) -> tuple[np.ndarray, list[int]]:
+    """Poses ``(n, 7)``: each block laid flat, resting on what is under it, x, y and yaw fitted to its corners' rays;
+    and which of each block's pose hypotheses that came from.
+
+    Bottom to top: a block's support height is the highest top among the blocks below whose footprint
+    overlaps its own (or the table); it is moved along its line of sight to that height and its x, y and
+    yaw fitted there; if that changes what is under it, once more (at most four times). Of a block's
+    hypotheses (a single marker's two poses), the one whose resting block explains the rays best wins."""
+    sizes = observation.sizes
+    beside = geometry.same_level(sizes, observation.poses)
+    poses = observation.poses.copy()
+    tops = np.zeros(len(blocks))
+    chosen: list[int] = []
+    camera = view.table_from_camera.translation_m
+    for i, (spec, hypotheses, seen) in enumerate(blocks):
+        trials: list[tuple[float, np.ndarray, float, int]] = []
+        for k, hypothesis in enumerate(hypotheses):
+            trial = poses.copy()
+            flat, _ = lay_flat(hypothesis.quaternion())
+            trial[i, :3], trial[i, 3:7] = hypothesis.translation_m, flat
+            hz = float(geometry.half_height(sizes[i], flat))
+            carriers_before: tuple[int, ...] | None = None
+            top = hz * 2
+            for _ in range(4):
+                carriers = _carriers(i, trial, sizes, beside)
+                if carriers == carriers_before:
+                    break
+                base = max((tops[j] for j in carriers), default=0.0)
+                z = base + hz
+                ray = trial[i, :3] - camera
+                xy = camera[:2] + ray[:2] * (z - camera[2]) / ray[2] if abs(ray[2]) > 1e-9 else trial[i, :2]
+                start = Transform(geometry.quat_to_matrix(trial[i, 3:7]), np.array([xy[0], xy[1], z]))
+                fit = _fit_resting(spec, seen, view, start)
+                trial[i, :3], trial[i, 3:7] = fit.translation_m, fit.quaternion()
+                top = z + hz
+                carriers_before = carriers
+            residual = _rms_px(_ray_residuals(spec, seen, view, Transform.from_pose(trial[i, :3], trial[i, 3:7])), view)
+            trials.append((residual, trial, top, k))
+        best = min(trials, key=lambda t: t[0])
+        tied = [t for t in trials if t[0] <= TIE_FACTOR * best[0] + TIE_SLACK_PX]
+        if len(tied) > 1:
+            # One marker seen from afar fits two poses about equally well. A tower seen at rest stands: prefer the
+            # pose under which the block is held by what is under it; if that does not decide, say so.
+            from ..equilibrium import static_margin
+
+            standing = [t for t in tied if static_margin(Tower(observation.with_poses(t[1]).blocks[: i + 1])) > 0]
+            if len(standing) == 1:
+                best = standing[0]
+            elif _pose_gap_m(tied, i) > AMBIGUOUS_M:
+                raise PerceptionError(
+                    f"block {spec.name!r} is ambiguous from this view: its one marker seen "
+                    f"({seen[0][0].key}{seen[0][0].where()}) fits {len(tied)} poses about equally well "
+                    f"({', '.join(f'{t[0]:.2f} px' for t in tied)}) that lie {_pose_gap_m(tied, i) * 1000:.0f} mm apart; "
+                    "a view that shows a second marker of it decides", field="perceived.blocks", block=spec.name)
+        poses[i], tops[i] = best[1][i], best[2]
+        chosen.append(best[3])
+    return poses, chosen
+
+
+def _pose_gap_m(trials: list[tuple[float, np.ndarray, float, int]], i: int) -> float:
+    """How far apart the centres of block ``i`` are among the trials."""
+    centres = [t[1][i, :3] for t in trials]
+    return max(float(np.linalg.norm(a - b)) for a in centres for b in centres)
+
+
+def _carriers(i: int, poses: np.ndarray, sizes: np.ndarray, beside: np.ndarray) -> tuple[int, ...]:
+    axes = geometry.footprint_axes(sizes, poses[:, 3:7])
+    return tuple(j for j in range(i) if not beside[i, j] and float(
+        geometry.footprint_overlap_depth(poses[i, :2], axes[i], poses[j, :2], axes[j])) > geometry.OVERLAP_EPS_M)
+
+
+def _rms_px(residuals: np.ndarray, view: View) -> float:
+    """RMS over corners of the angle between predicted and seen rays, in pixels."""
+    per_corner = np.linalg.norm(residuals.reshape(-1, 3), axis=1)
+    return float(np.sqrt(np.mean(per_corner**2)) * (view.pixels_per_radian or 1.0))
 
 
 def _heading(r: np.ndarray) -> float:
@@ -289,8 +376,10 @@ def _heading(r: np.ndarray) -> float:
 
 
 def _fuse_block(spec: BlockSpec, seen: list[tuple[MarkerSighting, MarkerSpec]], view: View,
-                opt: ReconstructionOptions) -> tuple[Transform, float, float]:
-    """The block's pose from its markers, and how far apart (metres, degrees) the markers put it."""
+                opt: ReconstructionOptions) -> tuple[list[Transform], float, float]:
+    """Poses the block may have from its markers (the likeliest first), and how far apart (metres, degrees)
+    the markers put it. A block seen by several markers has one; a block seen by one marker has one per
+    pose that marker may have (the rays decide between them, :func:`_rest_on_rays`)."""
     options: list[list[Transform]] = []
     for s, m in seen:
         block_from_marker = m.block_from_marker(spec.size_m)
@@ -311,23 +400,37 @@ def _fuse_block(spec: BlockSpec, seen: list[tuple[MarkerSighting, MarkerSpec]], 
         if score < best_score:
             best_combo, best_score = combo, score
     assert best_combo is not None
+    rays = view.pixels_per_radian is not None and all(s.bearings_camera is not None for s, _ in seen)
     worst_m, worst_deg = 0.0, 0.0
     for (a, sa), (b, sb) in itertools.combinations(zip(best_combo, [s for s, _ in seen]), 2):
         d = float(np.linalg.norm(a.translation_m - b.translation_m))
         g = math.degrees(rotation_angle_rad(a.rotation, b.rotation))
         worst_m, worst_deg = max(worst_m, d), max(worst_deg, g)
-        if d > opt.agreement_m or g > opt.agreement_deg:
+        if g > opt.agreement_deg or (not rays and d > opt.agreement_m):
             raise MarkersDisagree(
                 f"markers {sa.key} and {sb.key} of block {spec.name!r} put it {d * 1000:.1f} mm and {g:.1f} degrees apart "
-                f"(limits {opt.agreement_m * 1000:g} mm, {opt.agreement_deg:g} degrees): is one of them on another face "
-                "or position than the catalogue says?", field="catalog", block=spec.name,
+                f"(limits {'' if rays else f'{opt.agreement_m * 1000:g} mm, '}{opt.agreement_deg:g} degrees): is one of "
+                "them on another face or position than the catalogue says?", field="catalog", block=spec.name,
                 markers=[str(sa.key), str(sb.key)], distance_m=d, angle_deg=g, limit=[opt.agreement_m, opt.agreement_deg])
+    if len(seen) == 1:
+        hypotheses = sorted(options[0], key=lambda p: float(geometry.tilt_from_vertical_rad(p.quaternion())))
+        return ([_fit_free(spec, seen, view, h) for h in hypotheses] if rays else hypotheses[:1]), 0.0, 0.0
     position = np.mean([p.translation_m for p in best_combo], axis=0)
     rotation = mean_rotation([p.rotation for p in best_combo])
     pose = Transform(rotation, position)
-    if view.pixels_per_radian is not None and all(s.bearings_camera is not None for s, _ in seen):
+    if rays:
         pose = _fit_free(spec, seen, view, pose)
-    return pose, worst_m, worst_deg
+        if len(seen) > 1:
+            per_marker = [(_rms_px(_ray_residuals(spec, [sm], view, pose), view), sm[0]) for sm in seen]
+            worst_px, worst = max(per_marker, key=lambda e: e[0])
+            if worst_px > opt.agreement_px:
+                others = ", ".join(str(s.key) for s, _ in seen if s is not worst)
+                raise MarkersDisagree(
+                    f"marker {worst.key} of block {spec.name!r} is seen {worst_px:.1f} px rms from where its other markers "
+                    f"({others}) put it (limit {opt.agreement_px:g} px): is it on another face or position than the "
+                    "catalogue says, or are two blocks carrying the same markers?", field="catalog", block=spec.name,
+                    markers=[str(s.key) for s, _ in seen], residual_px=worst_px, limit=opt.agreement_px)
+    return [pose], worst_m, worst_deg
 
 
 def _corner_points(spec: BlockSpec, seen: list[tuple[MarkerSighting, MarkerSpec]]) -> np.ndarray:
