@@ -67,10 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=defaults.SAMPLES,
                    help=f"Monte Carlo samples of the true state (default {defaults.SAMPLES})")
     p.add_argument("--seed", type=int, default=defaults.SEED)
-    p.add_argument("--sensor-sigma", type=float, default=None, metavar="METRES",
+    p.add_argument("--sensor-sigma", type=float, default=defaults.SENSOR_SIGMA_M, action=_Given, metavar="METRES",
                    help="standard deviation of every block's observed x and y (default 0: no noise, deterministic; "
                         "for an image, the camera file's measured sensor_noise)")
-    p.add_argument("--sensor-sigma-yaw", type=float, default=None, metavar="RADIANS")
+    p.add_argument("--sensor-sigma-yaw", type=float, default=defaults.SENSOR_SIGMA_YAW_RAD, action=_Given,
+                   metavar="RADIANS")
     _perception_arguments(p, required=False)
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="one JSON object per tower per line")
@@ -104,10 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"P(stable) a candidate must reach (default {defaults.THRESHOLD:g})")
     p.add_argument("--samples-per-candidate", type=int, default=defaults.SAMPLES_PER_CANDIDATE, metavar="N",
                    help=f"per-candidate cap (default {defaults.SAMPLES_PER_CANDIDATE})")
-    p.add_argument("--sensor-sigma", type=float, default=None, metavar="METRES",
+    p.add_argument("--sensor-sigma", type=float, default=defaults.SENSOR_SIGMA_M, action=_Given, metavar="METRES",
                    help="standard deviation of every block's observed x and y (default 0: no noise; for an image, "
                         "the camera file's measured sensor_noise)")
-    p.add_argument("--sensor-sigma-yaw", type=float, default=None, metavar="RADIANS")
+    p.add_argument("--sensor-sigma-yaw", type=float, default=defaults.SENSOR_SIGMA_YAW_RAD, action=_Given,
+                   metavar="RADIANS")
     p.add_argument("--actuation-sigma", type=float, default=defaults.ACTUATION_SIGMA_M, metavar="METRES",
                    help="standard deviation of the executed placement's x and y (default 0: no noise)")
     p.add_argument("--support", default=None, metavar="NAME", help="place on this block (default: the highest top)")
@@ -257,6 +259,15 @@ def _ros_config(args: argparse.Namespace) -> Any:
                      frames=frames)
 
 
+class _Given(argparse.Action):
+    """Stores the value and notes that it was given (so a camera file's measured noise does not override it)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"{self.dest}_given", True)
+
+
 def _perception_arguments(p: argparse.ArgumentParser, required: bool) -> None:
     g = p.add_argument_group("perception (an image or marker poses instead of a tower file; docs/perception.md)")
     g.add_argument("--camera", type=Path, default=None, required=required, metavar="CAMERA.json",
@@ -303,16 +314,14 @@ def _observed(path: Path, args: argparse.Namespace, extra_absent: Sequence[str] 
     return seen.tower, seen
 
 
-def _sensor_sigmas(args: argparse.Namespace, seen: Any, default_m: float,
+def _sensor_sigmas(args: argparse.Namespace, seen: Any, default_m: float = 0.0,
                    default_yaw_rad: float = 0.0) -> tuple[float, float, str]:
     """The sensor noise a query uses: as given, else an image's camera's measured noise, else the default."""
     noise = seen.camera.sensor_noise if seen is not None and seen.camera is not None else None
-    xy = args.sensor_sigma if args.sensor_sigma is not None else (
-        max(noise.sigma_x_m, noise.sigma_y_m) if noise is not None else default_m)
-    yaw = args.sensor_sigma_yaw if args.sensor_sigma_yaw is not None else (
-        noise.sigma_yaw_rad if noise is not None else default_yaw_rad)
-    source = "as given" if args.sensor_sigma is not None else ("the camera file's measured sensor_noise"
-                                                               if noise is not None else "the default")
+    given_xy, given_yaw = getattr(args, "sensor_sigma_given", False), getattr(args, "sensor_sigma_yaw_given", False)
+    xy = args.sensor_sigma if given_xy or noise is None else max(noise.sigma_x_m, noise.sigma_y_m)
+    yaw = args.sensor_sigma_yaw if given_yaw or noise is None else noise.sigma_yaw_rad
+    source = "as given" if given_xy else ("the camera file's measured sensor_noise" if noise is not None else "the default")
     return xy, yaw, source
 
 
