@@ -304,7 +304,10 @@ def _observed(path: Path, args: argparse.Namespace, extra_absent: Sequence[str] 
     from .tower import load_tower
 
     if not is_perception_input(path):
-        return load_tower(path), None
+        # the observation as read goes to the coordinator, which conditions it and reports what it changed;
+        # conditioning it here too fails fast on a bad file, before a farm starts
+        load_tower(path)
+        return load_tower(path, check_physics=False), None
     if args.camera is None or args.catalog is None:
         raise StackcauseError(f"{path} is an image or marker-pose file: give --camera CAMERA.json and --catalog "
                               "BLOCKS.json to perceive it", field="camera")
@@ -403,6 +406,10 @@ def _emit(answer: dict[str, Any], as_json: bool, text: str, draw: Callable[[], P
         print(json.dumps(answer), flush=True)
         return
     print(text, flush=True)
+    if answer.get("conditioning"):
+        from .conditioning import format_conditioning
+
+        print(format_conditioning(answer["conditioning"]), flush=True)
     if draw is not None:
         print(f"  picture: {draw()}", flush=True)
 

@@ -187,6 +187,10 @@ def condition_observation(tower: Tower, tolerances: Tolerances | None = None, *,
     poses = tower.poses.copy()
     n = tower.n_blocks
 
+    # Gaps and interpenetrations are judged in the observation's own geometry (tilted extents), so
+    # laying a tilted column flat does not add up into a gap at its top.
+    hz_seen = geometry.half_height(sizes, poses[:, 3:7])
+    seen_bottom, seen_top = poses[:, 2] - hz_seen, poses[:, 2] + hz_seen
     flat, tilt = lay_flat(poses[:, 3:7])
     tilt_deg = np.degrees(tilt)
     for i in range(n):
@@ -244,8 +248,9 @@ def condition_observation(tower: Tower, tolerances: Tolerances | None = None, *,
             if depth > geometry.OVERLAP_EPS_M:
                 carriers.append((j, float(seated_top[j])))
         base = max((top for _, top in carriers), default=0.0)
-        under = [names[j] for j, top in carriers if top >= base - NUMERICAL_EPS_M] or ["table"]
-        change = base - (poses[i, 2] - hz[i])
+        resting = [j for j, top in carriers if top >= base - NUMERICAL_EPS_M]
+        under = [names[j] for j in resting] or ["table"]
+        change = max((float(seen_top[j]) for j in resting), default=0.0) - float(seen_bottom[i])
         if abs(change) > position_limit:
             what = "the table" if under == ["table"] else " and ".join(repr(u) for u in under)
             if change < 0:
@@ -262,8 +267,8 @@ def condition_observation(tower: Tower, tolerances: Tolerances | None = None, *,
                         f"; more than the {tol.position_m * 1000:g} mm re-seated as perception noise")
             raise InvalidTower(message, field=f"{field}[{i}].position", limit=position_limit, block=names[i],
                                amount_m=float(abs(change)))
+        seat[i] = base + hz[i] - poses[i, 2]
         poses[i, 2] = base + hz[i]
-        seat[i] = change
         seated_top[i] = base + 2 * hz[i]
         rests_on[i] = tuple(under)
 
@@ -288,3 +293,19 @@ def _listed_after_under(i: int, poses: np.ndarray, axes: np.ndarray, hz: np.ndar
         if depth > geometry.OVERLAP_EPS_M and abs(poses[j, 2] + hz[j] - bottom) < 0.5 * hz[i]:
             return names[j]
     return None
+
+
+def format_conditioning(summary: dict[str, Any]) -> str:
+    """The ``conditioning`` part of an answer as lines for a terminal."""
+    blocks = summary.get("blocks", [])
+    head = (f"  observation conditioned ({len(blocks)} block{'s' if len(blocks) != 1 else ''} corrected; at most "
+            f"{summary.get('max_tilt_deg', 0):.2f} deg laid flat, {summary.get('max_seat_mm', 0):.1f} mm re-seated, "
+            f"{summary.get('max_push_mm', 0):.1f} mm pushed apart)")
+    lines = [head]
+    for b in blocks[:6]:
+        c = BlockCorrection(b["block"], b.get("tilt_deg", 0.0), b.get("seat_mm", 0.0) / 1000, b.get("push_mm", 0.0) / 1000,
+                            b.get("push_from"), tuple(b.get("rests_on", ())))
+        lines.append("    " + c.text())
+    if len(blocks) > 6:
+        lines.append(f"    ... and {len(blocks) - 6} more")
+    return "\n".join(lines)
