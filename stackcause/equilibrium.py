@@ -250,33 +250,36 @@ def balances(tower: Tower, patches: Sequence[ContactPatch], shrink_m: float = 0.
     com = tower.poses[:, :3]
     length = float(np.max(tower.sizes))
     weight = float(masses.sum() * 9.81)
-    columns: list[np.ndarray] = []
+    blocks: list[np.ndarray] = []
     for patch in patches:
         s = shrink_m if shrink_only is None or patch.upper in shrink_only else others_shrink_m
         verts = patch.vertices(s)
         if len(verts) == 0:
             continue
         normal = patch.normal
-        rays = [normal] if patch.friction <= 0 else [
-            normal + patch.friction * patch.u, normal - patch.friction * patch.u,
-            normal + patch.friction * patch.v, normal - patch.friction * patch.v,
-        ]
-        for p in verts:
-            for r in rays:
-                col = np.zeros(6 * n)
-                for body, sign in ((patch.upper, 1.0), (patch.lower, -1.0)):
-                    if body is None:
-                        continue
-                    f = sign * r
-                    col[6 * body: 6 * body + 3] = f / weight
-                    col[6 * body + 3: 6 * body + 6] = np.cross(p - com[body], f) / (weight * length)
-                columns.append(col)
+        if patch.friction <= 0:
+            rays = normal[None, :]
+        else:
+            mu_u, mu_v = patch.friction * patch.u, patch.friction * patch.v
+            rays = np.stack([normal + mu_u, normal - mu_u, normal + mu_v, normal - mu_v])
+        # one column per (vertex, ray): the unit force of that ray applied at that vertex
+        points = np.repeat(verts, len(rays), axis=0)
+        forces = np.tile(rays, (len(verts), 1))
+        cols = np.zeros((len(forces), 6 * n))
+        for body, sign in ((patch.upper, 1.0), (patch.lower, -1.0)):
+            if body is None:
+                continue
+            f = sign * forces
+            cols[:, 6 * body: 6 * body + 3] = f / weight
+            cols[:, 6 * body + 3: 6 * body + 6] = np.cross(points - com[body], f) / (weight * length)
+        blocks.append(cols)
+    columns = np.concatenate(blocks) if blocks else np.zeros((0, 6 * n))
     b = np.zeros(6 * n)
     for k in range(n):
         b[6 * k: 6 * k + 3] = -masses[k] * GRAVITY / weight
-    if not columns:
+    if not len(columns):
         return False
-    a = np.array(columns).T
+    a = columns.T
     res = linprog(np.zeros(a.shape[1]), A_eq=a, b_eq=b, bounds=(0, None), method="highs")
     return bool(res.status == 0)
 
