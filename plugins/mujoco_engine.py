@@ -377,6 +377,8 @@ class Termination:
         self.fell = np.zeros(rollouts, dtype=bool)
         self.fall_step = np.full(rollouts, -1, dtype=np.int64)
         self.slow_checks = np.zeros(rollouts, dtype=np.int64)
+        self.run_tilt = np.zeros((rollouts, n_blocks))  # each block's tilt at the first check of its quiet run
+        self.growth_rad = math.radians(settings.rest_tilt_growth_deg)
         self.end_step = np.zeros(rollouts, dtype=np.int64)
         self.block_fell = np.zeros((rollouts, n_blocks), dtype=bool)
         self.max_disp = np.zeros(rollouts)
@@ -414,7 +416,14 @@ class Termination:
         slow = (np.linalg.norm(v[..., 0:3], axis=-1) < s.rest_linear_speed_m_s) & (
             np.linalg.norm(v[..., 3:6], axis=-1) < s.rest_angular_speed_rad_s
         )
-        slow_checks = np.where(slow.all(axis=1), self.slow_checks[ids] + 1, 0)
+        quiet = slow.all(axis=1)
+        run_tilt = self.run_tilt[ids]
+        starting = quiet & (self.slow_checks[ids] == 0)
+        run_tilt[starting] = tilt[starting]
+        turning = quiet & ~starting & ((tilt - run_tilt) > self.growth_rad).any(axis=1)
+        run_tilt[turning] = tilt[turning]  # still turning: the quiet run starts again here
+        self.run_tilt[ids] = run_tilt
+        slow_checks = np.where(quiet, np.where(turning, 1, self.slow_checks[ids] + 1), 0)
         self.slow_checks[ids] = slow_checks
 
         stood = ~falling & (

@@ -290,6 +290,7 @@ class CheckSchedule:
     fall_cos_half: float
     rest_v2: float
     rest_w2: float
+    rest_growth_rad: float
     grace_s: float
     record_final_poses: bool
 
@@ -318,6 +319,7 @@ class CheckSchedule:
             fall_cos_half=math.cos(math.radians(s.fall_tilt_deg) / 2.0),
             rest_v2=s.rest_linear_speed_m_s**2,
             rest_w2=s.rest_angular_speed_rad_s**2,
+            rest_growth_rad=math.radians(s.rest_tilt_growth_deg),
             grace_s=s.fall_grace_s,
             record_final_poses=s.record_final_poses,
         )
@@ -353,9 +355,12 @@ def run_rollout(client: int, ids: Sequence[int], pose: np.ndarray, sched: CheckS
     velocity_from, settle_index = sched.velocity_from, sched.settle_index
     horizon_index, rest_checks = sched.horizon_index, sched.rest_checks
 
+    growth = sched.rest_growth_rad
     max_d2 = 0.0
     min_dot = 1.0
     rest_run = 0
+    dots = [1.0] * n
+    run_tilt = [0.0] * n
     j = 0
     fell_at = -1
     last: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
@@ -364,13 +369,14 @@ def run_rollout(client: int, ids: Sequence[int], pose: np.ndarray, sched: CheckS
             step(physicsClientId=client)
         last = [get_pose(b, physicsClientId=client) for b in ids]
         crossed = False
-        for (pos, orn), (_, q0) in zip(last, bodies):
+        for k, ((pos, orn), (_, q0)) in enumerate(zip(last, bodies)):
             x0, y0, z0, qx, qy, qz, qw = q0
             dx = pos[0] - x0
             dy = pos[1] - y0
             dz = pos[2] - z0
             d2 = dx * dx + dy * dy + dz * dz
             dot = abs(orn[0] * qx + orn[1] * qy + orn[2] * qz + orn[3] * qw)
+            dots[k] = dot
             if d2 > max_d2:
                 max_d2 = d2
             elif d2 != d2:
@@ -392,7 +398,18 @@ def run_rollout(client: int, ids: Sequence[int], pose: np.ndarray, sched: CheckS
                 ):
                     at_rest = False
                     break
-            rest_run = rest_run + 1 if at_rest else 0
+            if at_rest:
+                tilts = [2.0 * math.acos(min(1.0, d)) for d in dots]
+                if rest_run == 0:
+                    run_tilt = tilts
+                    rest_run = 1
+                elif any(t - t0 > growth for t, t0 in zip(tilts, run_tilt)):
+                    run_tilt = tilts  # still turning: the quiet run starts again here
+                    rest_run = 1
+                else:
+                    rest_run += 1
+            else:
+                rest_run = 0
             if j >= settle_index and rest_run >= rest_checks:
                 break
         if j >= horizon_index:

@@ -49,9 +49,14 @@ class SimSettings:
     A rollout is called *fell* at the first check where any block has moved more
     than ``fall_displacement_m`` from its initial position or tilted more than
     ``fall_tilt_deg`` from its initial orientation. It is called *stood* once
-    ``t >= settle_time_s`` and every block has been slower than
-    ``rest_linear_speed_m_s`` / ``rest_angular_speed_rad_s`` for ``rest_checks``
-    consecutive checks, or when ``horizon_s`` is reached without a fall.
+    ``t >= settle_time_s`` and every block has been *quiet* for ``rest_checks``
+    consecutive checks, or when ``horizon_s`` is reached without a fall. Quiet:
+    slower than ``rest_linear_speed_m_s`` / ``rest_angular_speed_rad_s``, and
+    turned no further than ``rest_tilt_growth_deg`` (from its initial
+    orientation) since the first check of the quiet run: a block tipping slowly
+    about an edge (its centre of mass on the edge, an unstable equilibrium whose
+    tilt grows exponentially) can be slower than any speed threshold at first,
+    but not still.
     After a fall the simulation continues for ``fall_grace_s`` so that
     ``block_fell`` names every block the collapse carries, not only the first.
 
@@ -74,6 +79,7 @@ class SimSettings:
     rest_linear_speed_m_s: float = 0.002
     rest_angular_speed_rad_s: float = 0.05
     rest_checks: int = 5
+    rest_tilt_growth_deg: float = 0.01
     check_interval_s: float = 0.01
     horizon_s: float = 2.0
     fall_grace_s: float = 0.1
@@ -86,6 +92,7 @@ class SimSettings:
         "rest_linear_speed_m_s": (1e-6, 1.0),
         "rest_angular_speed_rad_s": (1e-6, 10.0),
         "rest_checks": (1, 1000),
+        "rest_tilt_growth_deg": (1e-6, 90.0),
         "check_interval_s": (1e-4, 1.0),
         "horizon_s": (0.01, 20.0),
         "fall_grace_s": (0.0, 5.0),
