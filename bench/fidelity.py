@@ -10,7 +10,8 @@ critical block's width) the false falls (the oracle balances the tower, the engi
 false stands (the reverse). Towers within ``--clear`` (default 1%) of the limit are listed apart: there the
 oracle's verdict is the measure-zero knife edge and no engine is held to it. It also runs the tilted
 observations *unconditioned* (what an engine makes of perception's tilts, as information), compares each
-default to its converged reference (MuJoCo at 1 ms steps, PyBullet at 2 kHz with 300 iterations), and
+default to its converged reference (MuJoCo at 1 ms steps with solref (0.002, 1), PyBullet at 4 kHz with 300
+iterations), and
 measures rollouts per second of each default against the previous defaults on the same rollouts,
 interleaved, as a ratio. ``--scale`` multiplies the suite sizes (1.0: about 1200 towers).
 
@@ -22,6 +23,7 @@ built in (``CONFIGS``).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import pickle
@@ -58,10 +60,11 @@ class Config:
 
 CONFIGS = {
     "mujoco": Config("mujoco", "mujoco"),
-    "mujoco-reference": Config("mujoco-reference", "mujoco", {"timestep_s": 0.001}),
-    "mujoco-previous": Config("mujoco-previous", "mujoco", {"timestep_s": 0.01, "solref": [0.02, 1.0]}, PREVIOUS_SETTINGS),
+    "mujoco-reference": Config("mujoco-reference", "mujoco", {"timestep_s": 0.001, "solref": [0.002, 1.0]}),
+    "mujoco-previous": Config("mujoco-previous", "mujoco", {"timestep_s": 0.01, "solref": [0.02, 1.0], "snap_tilt_deg": 0,
+                                                             "snap_gap_m": 0}, PREVIOUS_SETTINGS),
     "pybullet": Config("pybullet", "pybullet"),
-    "pybullet-reference": Config("pybullet-reference", "pybullet", {"timestep_s": 1 / 2000, "solver_iterations": 300}),
+    "pybullet-reference": Config("pybullet-reference", "pybullet", {"timestep_s": 1 / 4000, "solver_iterations": 300}),
     "pybullet-previous": Config("pybullet-previous", "pybullet", {"timestep_s": 1 / 480, "solver_iterations": 100,
                                                                    "contact_erp": 0.3}, PREVIOUS_SETTINGS),
 }
@@ -114,6 +117,16 @@ def run(config: Config, towers: list[Tower], jobs: int) -> tuple[list[bool], flo
             parts = list(pool.map(_simulate, tasks))
     del began
     return [fell for part in parts for fell, _ in part], time.monotonic() - wall
+
+
+GAPS_M = (3e-6, 3e-5, 1e-4)
+
+
+def _opened(poses: np.ndarray, gap_m: float) -> np.ndarray:
+    """A column's poses with every block raised ``gap_m`` per block below it."""
+    out = poses.copy()
+    out[:, 2] += np.arange(len(poses)) * gap_m
+    return out
 
 
 def band_of(rel: float) -> int:
@@ -221,9 +234,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         chosen += [spec.split("=", 1)[0] for spec in args.config]
     sizes = {k: max(1, round(v * args.scale)) for k, v in SIZES.items()}
     began = time.monotonic()
-    cache = args.out / f"suites-seed{args.seed}-scale{args.scale:g}.pickle"
+    # the generators are pure functions of the seed, the sizes and their own code: key the cache by all three
+    code = hashlib.blake2b(b"".join(Path(m.__file__).read_bytes() for m in (suites, suites.equilibrium,
+                                                                          suites.geometry)), digest_size=4).hexdigest()
+    cache = args.out / f"suites-seed{args.seed}-scale{args.scale:g}-{code}.pickle"
     if cache.exists() and not args.rebuild:
-        rows = pickle.loads(cache.read_bytes())  # the generators are pure functions of seed and sizes
+        rows = pickle.loads(cache.read_bytes())
     else:
         rows = build_suites(sizes, args.seed, args.jobs)
         args.out.mkdir(parents=True, exist_ok=True)
@@ -260,6 +276,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"\n{name} on tilted observations NOT conditioned: wrong / towers clear of 1% per tilt: "
               + ", ".join(f"{k}: {v[0]}/{v[1]}" for k, v in by_tilt.items()))
         results["configs"][name]["unconditioned_tilted"] = by_tilt
+    # the conditioned columns with every interface opened by a few microns (a solver's or a float's residue)
+    columns = [r for r in rows if r.suite == "columns" and abs(r.relative_margin) >= BANDS[0]]
+    for name in chosen:
+        if not columns or args.no_unconditioned:
+            break
+        by_gap = {}
+        for gap in GAPS_M:
+            gapped = [r.tower.with_poses(_opened(r.tower.poses, gap)) for r in columns]
+            fell, _ = run(configs[name], gapped, args.jobs)
+            by_gap[f"{gap * 1e6:g} um"] = [sum(int(r.stands == f) for r, f in zip(columns, fell)), len(columns)]
+        print(f"{name} on columns with every interface opened by a gap: wrong / towers clear of 1%: "
+              + ", ".join(f"{k}: {v[0]}/{v[1]}" for k, v in by_gap.items()))
+        results["configs"][name]["gapped_columns"] = by_gap
     # each default against its converged reference
     for e in engines:
         ref = f"{e}-reference"

@@ -192,16 +192,16 @@ def tilted(count_per_tilt: int, seed: int = 0) -> list[SuiteTower]:
 def _targeted(build: Callable[[float], Tower], target_m: float, lo: float, hi: float, steps: int = 18) -> Tower:
     """``build(x)`` for the x in [lo, hi] whose static margin is nearest ``target_m``, by bisection
     (the margin falls as x grows: a load moved outwards)."""
-    def margin(x: float) -> float:
-        return equilibrium.equilibrium(build(x), critical=False, precision_m=2e-5).margin_m
+    def above(x: float) -> bool:
+        return equilibrium.margin_exceeds(build(x), target_m)
 
-    if margin(hi) > target_m:
+    if above(hi):
         return build(hi)
-    if margin(lo) < target_m:
+    if not above(lo):
         return build(lo)
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if margin(mid) > target_m else (lo, mid)
+        lo, hi = (mid, hi) if above(mid) else (lo, mid)
     return build(0.5 * (lo + hi))
 
 

@@ -20,6 +20,23 @@ threshold therefore follows the true footprint. Stiff impedance
 (``solimp`` 0.999..0.9999) keeps an off-centre load from sagging the contacts
 into a tilt.
 
+Snapping. The contacts need faces that touch exactly. Faces a few microns
+apart start outside the contact band: for the first step the blocks fall
+freely, and a 10 ms step of free fall is ~1 mm, which drives them into the
+stiff contacts and kicks the tower (a 6-cube staircase 5 mm inside its limit
+toppled with 3 um gaps at its interfaces; with every block tilted 0.003
+degrees, one corner touching and the others microns up, likewise). So before a
+rollout near-contacts are made exact: blocks within ``snap_tilt_deg`` (0.05) of
+lying on a face are laid flat on it, and a block whose bottom is within
+``snap_gap_m`` (50 um) of a top face under it, or of the table, is set down on
+it. Such offsets are rounding of resting poses (float round trips, a solver's
+residue), and physically nothing: 0.05 degrees lifts the edge of an 8 cm block
+by 70 um. A perception system's larger errors are corrected by observation
+conditioning before they reach an engine. Larger gaps and tilts are simulated
+as given, and at these defaults they are not converged (bench/fidelity.py
+measures it: drops and blocks rocking down from 0.1-2 degrees want 2 ms steps
+with ``solref`` (0.004, 1)).
+
 Friction. MuJoCo combines the friction of two touching geoms by taking the
 larger, so block-on-block contacts use the larger of the two blocks' frictions.
 The table has friction 0 and loses that comparison: a block on the table uses
@@ -51,7 +68,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from stackcause.conditioning import lay_flat
 from stackcause.errors import InvalidInput, SimulationFailed
+from stackcause.geometry import OVERLAP_EPS_M, footprint_axes, footprint_overlap_depth, half_height
 from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, Scene, SimSettings
 
 try:  # MuJoCo >= 4.0; older releases can only use the loop driver
@@ -83,6 +102,8 @@ class EngineOptions:
     driver: str = "batch"
     max_batch: int = 1024
     model_cache_size: int = 32
+    snap_tilt_deg: float = 0.05
+    snap_gap_m: float = 5e-5
 
 
 DRIVERS = ("batch", "loop")
@@ -135,6 +156,9 @@ def parse_options(**options: Any) -> EngineOptions:
       (one mj_step loop per rollout).
     - ``max_batch``: most rollouts stepped together.
     - ``model_cache_size``: compiled scenes kept.
+    - ``snap_tilt_deg`` / ``snap_gap_m``: near-contacts made exact before the
+      rollout: tilts below the first laid flat, gaps and interpenetrations below
+      the second closed (module docstring, "Snapping"); 0 turns each off.
     """
     known = [f.name for f in fields(EngineOptions)]
     unknown = sorted(set(options) - set(known))
@@ -178,6 +202,11 @@ def parse_options(**options: Any) -> EngineOptions:
         out["model_cache_size"] = int(
             _number("model_cache_size", options["model_cache_size"], 1, 1 << 16, integer=True)
         )
+
+    if "snap_tilt_deg" in options:
+        out["snap_tilt_deg"] = _number("snap_tilt_deg", options["snap_tilt_deg"], 0.0, 1.0)
+    if "snap_gap_m" in options:
+        out["snap_gap_m"] = _number("snap_gap_m", options["snap_gap_m"], 0.0, 1e-3)
 
     result = EngineOptions(**out)
     if result.solref[0] < 2 * result.timestep_s * (1 - 1e-12):
@@ -330,6 +359,41 @@ def validate_poses(scene: Scene, poses: Any) -> np.ndarray:
     if (np.linalg.norm(poses[..., 3:7], axis=-1) < 1e-6).any():
         raise InvalidInput("has a zero orientation quaternion", field="poses")
     return poses
+
+
+def snap_to_contact(scene: Scene, poses: np.ndarray, tilt_deg: float, gap_m: float) -> np.ndarray:
+    """``poses`` with near-contacts made exact (module docstring, "Snapping").
+
+    Every block within ``tilt_deg`` of lying on a face is laid flat on it (the smallest rotation, heading
+    kept); then, bottom to top as listed, a block whose bottom is within ``gap_m`` of the top of a block
+    under its footprint (or of the table) is set down exactly on the highest such top. Blocks farther
+    from any support than ``gap_m`` are left where they are."""
+    sizes = np.array([b.size_m for b in scene.bodies], dtype=float)
+    out = poses.copy()
+    if tilt_deg > 0:
+        flat, angle = lay_flat(poses[..., 3:7])
+        small = (angle > 0) & (angle < math.radians(tilt_deg))
+        if small.any():
+            out[..., 3:7] = np.where(small[..., None], flat, poses[..., 3:7])
+    if gap_m <= 0:
+        return out
+    hz = half_height(sizes[None], out[..., 3:7])  # (R, n)
+    hz_seen = half_height(sizes[None], poses[..., 3:7])
+    axes = footprint_axes(sizes[None], out[..., 3:7])
+    top = np.zeros(hz.shape)  # after snapping
+    for i in range(scene.n_blocks):
+        # near-contacts are judged in the poses as given, so small offsets do not add up along a column
+        bottom = poses[:, i, 2] - hz_seen[:, i]
+        base = np.where(np.abs(bottom) <= gap_m, 0.0, -np.inf)
+        for j in range(i):
+            touching = (np.abs(poses[:, j, 2] + hz_seen[:, j] - bottom) <= gap_m) & (
+                footprint_overlap_depth(out[:, i, :2], axes[:, i], out[:, j, :2], axes[:, j]) > OVERLAP_EPS_M
+            )
+            base = np.where(touching, np.maximum(base, top[:, j]), base)
+        near = np.isfinite(base)
+        out[:, i, 2] = np.where(near, base + hz[:, i], out[:, i, 2])
+        top[:, i] = out[:, i, 2] + hz[:, i]
+    return out
 
 
 def tilt_rad(quat0: np.ndarray, quat: np.ndarray) -> np.ndarray:
@@ -502,6 +566,8 @@ class MujocoBackend(PhysicsBackend):
             "solimp": list(o.solimp),
             "contact_margin_m": o.contact_margin_m,
             "contact_preload_m": o.contact_preload_m,
+            "snap_tilt_deg": o.snap_tilt_deg,
+            "snap_gap_m": o.snap_gap_m,
             "friction": "larger of the two geoms'; table: "
             + ("each block's own" if o.table_friction is None else f"{o.table_friction} (priority)"),
         }
@@ -533,6 +599,8 @@ class MujocoBackend(PhysicsBackend):
             raise InvalidInput(f"must be SimSettings, got {type(settings).__name__}", field="settings")
         validate_scene(scene, self.options)
         poses = validate_poses(scene, poses)
+        if self.options.snap_tilt_deg > 0 or self.options.snap_gap_m > 0:
+            poses = snap_to_contact(scene, poses, self.options.snap_tilt_deg, self.options.snap_gap_m)
         rollouts, n = poses.shape[0], scene.n_blocks
         out = RolloutOutcomes.empty(rollouts, n, settings.record_final_poses)
         if rollouts == 0:

@@ -21,9 +21,13 @@ World, in SI units with z up:
   bottom block meets the table with its own coefficient. Rolling and spinning
   friction and restitution are zero.
 
-The default solver settings (480 Hz, 100 iterations, contact ERP 0.3) were
-chosen against the static centre-of-mass rule on uniform and mixed-size towers;
-docs/engines-pybullet.md has the measurements.
+The default solver settings (2 kHz, 150 iterations, contact ERP 0.3) were
+chosen against the static-equilibrium oracle on the calibration suites of
+``bench/fidelity.py`` (columns near their limit, yawed, tilted observations
+conditioned, bridges, several blocks per level, blocks on their sides, mixed
+frictions): the previous 480 Hz / 100 iterations let towers 1-5% inside their
+limit creep over it (the contacts sag a little every step and the tilt grows
+until the tower falls). docs/engines-pybullet.md has the measurements.
 
 ``build_world`` and ``RolloutPlan`` are shared with bench/bare_pybullet.py so the
 benchmark's bare loop runs exactly the same physics.
@@ -41,8 +45,8 @@ import pybullet as pb
 from stackcause.errors import InvalidInput, SimulationFailed
 from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, Scene, SimSettings
 
-DEFAULT_TIMESTEP_S = 1.0 / 480.0
-DEFAULT_SOLVER_ITERATIONS = 100
+DEFAULT_TIMESTEP_S = 1.0 / 2000.0
+DEFAULT_SOLVER_ITERATIONS = 150
 DEFAULT_CONTACT_ERP = 0.3
 DEFAULT_GRAVITY_M_S2 = 9.81
 # Bullet's own defaults, set explicitly on every reset: gContactBreakingThreshold

@@ -371,6 +371,16 @@ def equilibrium(tower: Tower, *, critical: bool = True, precision_m: float = MAR
     return Equilibrium(margin > 0, margin, block, "lp", tuple(patches))
 
 
+def margin_exceeds(tower: Tower, margin_m: float) -> bool:
+    """Whether the static margin exceeds ``margin_m``: one balance with every patch shrunk by that much
+    (grown, if negative), without searching for the margin itself."""
+    patches = find_patches(tower)
+    tree = tree_margins(tower, patches)
+    if tree is not None:
+        return min(m for _, m in tree) > margin_m
+    return balances(tower, patches, margin_m)
+
+
 def static_margin(tower: Tower) -> float:
     """The tower's static margin in metres (negative: no balance exists, it must fall)."""
     return equilibrium(tower, critical=False).margin_m
@@ -396,5 +406,5 @@ def is_tree(tower: Tower) -> bool:
 
 __all__ = [
     "ContactPatch", "Equilibrium", "balances", "equilibrium", "find_patches", "footprint_widths", "is_tree",
-    "lp_margin", "offset_polygon", "static_margin", "stands_statically", "supports", "tree_margins",
+    "lp_margin", "margin_exceeds", "offset_polygon", "static_margin", "stands_statically", "supports", "tree_margins",
 ]

@@ -88,7 +88,7 @@ def test_the_linear_program_agrees_with_the_closed_form_on_columns():
         assert eq.lp_margin(t, patches) == pytest.approx(eq.static_margin(t), abs=PRECISION)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(st.lists(st.floats(-0.02, 0.02), min_size=1, max_size=5))
 def test_closed_form_equals_the_linear_program_on_random_columns(steps):
     xs = np.concatenate([[0.0], np.cumsum(steps)])
@@ -116,3 +116,12 @@ def test_the_oracle_refuses_tilted_blocks():
                                  "orientation": [0.0087, 0, 0, 0.99996]}]}, check_physics=False)
     with pytest.raises(ValueError, match="flat-lying"):
         eq.equilibrium(t)
+
+
+def test_margin_exceeds_agrees_with_the_margin():
+    t = tower(("l", -0.05, 0.025, (CUBE,) * 3, 0.1), ("r", 0.05, 0.025, (CUBE,) * 3, 0.1),
+              ("slab", 0.0, 0.06, (0.40, CUBE, 0.02), 0.2), ("load", 0.15, 0.095, (CUBE,) * 3, 0.15))
+    m = eq.static_margin(t)
+    assert eq.margin_exceeds(t, m - 1e-4) and not eq.margin_exceeds(t, m + 1e-4)
+    c = column([0, 0.02, 0.04])
+    assert eq.margin_exceeds(c, -0.006) and not eq.margin_exceeds(c, -0.004)

@@ -301,10 +301,24 @@ def test_mixed_towers_follow_the_centre_of_mass_rule(backend, name, kinds, steps
     assert bool(out.fell[0]) is (not stable)
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: the MuJoCo backend topples near-limit towers whose "
-                   "blocks are tilted by thousandths of a degree (docs/engines-mujoco.md); remove when fixed")
 def test_a_near_limit_staircase_tilted_by_thousandths_of_a_degree_still_stands(backend):
     scene = cube_scene(6)
     xy = staircase(scene, np.array([(0.7, 0.7)] * 5), 0.005)  # 5 mm inside the static limit
     assert not backend.simulate(scene, column(scene, xy)[None], SimSettings()).fell[0]
     assert not backend.simulate(scene, tilted_column(scene, xy, 0.003)[None], SimSettings()).fell[0]
+
+
+def test_snapping_makes_near_contacts_exact_and_leaves_real_gaps_alone():
+    from stackcause.plugins.mujoco_engine import snap_to_contact
+
+    scene = cube_scene(3)
+    poses = column(scene)[None].copy()
+    poses[0, 1, 2] += 2e-5  # 20 um up: rounding, set down
+    poses[0, 2, 2] += 2e-5 + 3e-3  # 3 mm above its support: a real drop, left alone
+    half = np.radians(0.02) / 2
+    poses[0, 0, 3:7] = [np.sin(half), 0.0, 0.0, np.cos(half)]
+    snapped = snap_to_contact(scene, poses, 0.05, 5e-5)
+    np.testing.assert_allclose(snapped[0, :2, 2], [0.025, 0.075], atol=1e-12)
+    assert snapped[0, 2, 2] == pytest.approx(poses[0, 2, 2])
+    np.testing.assert_allclose(snapped[0, 0, 3:7], [0, 0, 0, 1], atol=1e-12)
+    assert np.array_equal(snap_to_contact(scene, poses, 0.0, 0.0), poses)
