@@ -1,10 +1,17 @@
-"""The embedded farm: a coordinator and local worker processes on loopback.
+"""The embedded farm: a coordinator and local worker processes, reachable only by their user.
 
 What every query command uses when no ``--connect`` endpoint is given. The
-coordinator runs in this process on a Zenoh peer session listening on a free
-loopback port; workers are separate processes (one per core by default) that
-connect to it; multicast scouting is off everywhere. Nothing to configure, no
-router. Leaving the context ends every process it started.
+coordinator runs in this process on a Zenoh peer session listening on a unix
+socket in a fresh private directory (mode 0700), so only the user who started
+the farm (and root) can reach it: no other local user can pose as a worker,
+intercept jobs or use the farm. Workers are separate processes (one per core by
+default) that connect to it; multicast scouting is off everywhere. Nothing to
+configure, no router. Leaving the context ends every process it started and
+removes the directory. On a system without unix sockets it falls back to a
+loopback TCP port (reachable by every local user).
+
+The workers are the user's own processes, so results are not re-run for
+verification unless a config asks for it (``dispatch.verify_fraction``).
 
 Start-up fails fast and says why: the backend is checked in this process first
 (an unknown name is ``unknown_backend``, a missing engine ``backend_unavailable``,
@@ -15,6 +22,7 @@ it ends the wait at once with the last lines of its own stderr.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,8 +31,9 @@ import time
 from typing import IO, Any, Sequence
 
 from stackcause.errors import FarmError
-from stackcause.zenoh_config import free_tcp_endpoint, make_config
+from stackcause.zenoh_config import free_tcp_endpoint, make_config, private_unix_endpoint
 
+from .dispatch import DispatchConfig
 from .service import CoordinatorConfig, CoordinatorService
 
 
@@ -55,11 +64,12 @@ class EmbeddedFarm:
     ):
         self.n_workers = default_worker_count() if workers is None else workers
         self.backend = backend
-        self.config = config
+        self.config = config or CoordinatorConfig(dispatch=DispatchConfig(verify_fraction=0.0))
         self.start_timeout_s = start_timeout_s
         self.worker_args = tuple(worker_args)
         self.quiet = quiet
-        self.endpoint = free_tcp_endpoint()
+        self.directory: str | None = None
+        self.endpoint = ""  # set on entering: a unix socket in a fresh private directory
         self.session: Any = None
         self.service: CoordinatorService | None = None
         self.processes: list[subprocess.Popen[bytes]] = []
@@ -72,6 +82,11 @@ class EmbeddedFarm:
 
         require_backend(self.backend)  # unknown name or missing engine: say so now, not after a timeout
         try:
+            if os.name == "posix":
+                self.directory = tempfile.mkdtemp(prefix="stackcause-farm-")
+                self.endpoint = private_unix_endpoint(self.directory)
+            else:  # pragma: no cover - no unix sockets
+                self.endpoint = free_tcp_endpoint()
             self.session = zenoh.open(make_config(mode="peer", listen=[self.endpoint]))
             self.service = CoordinatorService(self.session, self.config).start()
             for _ in range(self.n_workers):
@@ -140,3 +155,6 @@ class EmbeddedFarm:
         if self.session is not None:
             self.session.close()
             self.session = None
+        if self.directory is not None:
+            shutil.rmtree(self.directory, ignore_errors=True)
+            self.directory = None

@@ -9,6 +9,7 @@ answer on one worker, on four, in-process, or with a worker dying on the way.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -62,31 +63,47 @@ class StabilityPlan:
     """Monte Carlo over S0 ~ p(S0 | z0) with A = NULL: one rollout per sample.
 
     Without sensor noise every sample is the observed tower itself and the engines are deterministic, so one
-    rollout is the exact answer: the plan runs one, and the answer says ``deterministic`` (``ci`` is [p, p])."""
+    rollout is the exact answer: the plan runs one, and the answer says ``deterministic`` (``ci`` is [p, p]).
+
+    Jobs are planned ``window`` at a time (the next one as each result comes
+    in), so drawing and settling the poses of a large query is spread over its
+    run instead of done all at once, and only the window's poses are held.
+    """
 
     kind = "stability"
 
-    def __init__(self, request: StabilityRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS):
+    def __init__(self, request: StabilityRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, window: int = 64):
         self.request = request
         self.backend = request.backend
-        self.job_rollouts = job_rollouts
+        self.job_rollouts = max(1, int(job_rollouts))
+        self.window = max(1, int(window))
         self.deterministic = request.sensor_noise.is_zero
         self.samples = 1 if self.deterministic else request.samples
+        self._chunks = math.ceil(self.samples / self.job_rollouts)
+        self._planned = 0  # chunks handed out so far, in order
         self._pending: set[int] = set()
         n = request.tower.n_blocks
         self._fell = np.zeros(self.samples, dtype=bool)
         self._block_fell = np.zeros((self.samples, n), dtype=bool)
         self._sim_time = np.zeros(self.samples)
 
-    def start(self) -> Step:
+    def _next_jobs(self, count: int) -> list[RolloutJob]:
         req = self.request
         tower = req.tower
         jobs = []
-        for key, idx in enumerate(sample_chunks(self.samples, self.job_rollouts)):
+        while count > 0 and self._planned < self._chunks:
+            key = self._planned
+            lo = key * self.job_rollouts
+            idx = np.arange(lo, min(lo + self.job_rollouts, self.samples))
             poses = sample_true_states(tower.poses, tower.sizes, req.sensor_noise, req.seed, idx)
             jobs.append(RolloutJob(key, tower.scene, poses, req.settings, tag=idx))
             self._pending.add(key)
-        return Step(jobs=jobs)
+            self._planned += 1
+            count -= 1
+        return jobs
+
+    def start(self) -> Step:
+        return Step(jobs=self._next_jobs(self.window))
 
     def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
         if job.key not in self._pending:
@@ -96,8 +113,8 @@ class StabilityPlan:
         self._fell[idx] = outcomes.fell
         self._block_fell[idx] = outcomes.block_fell
         self._sim_time[idx] = outcomes.sim_time_s
-        if self._pending:
-            return Step()
+        if self._pending or self._planned < self._chunks:
+            return Step(jobs=self._next_jobs(1))
         return Step(answer=self.answer())
 
     def progress(self) -> tuple[int, int]:
@@ -105,7 +122,9 @@ class StabilityPlan:
         return self.samples - self._pending_rollouts(), self.samples
 
     def _pending_rollouts(self) -> int:
-        return sum(min(self.job_rollouts, self.samples - k * self.job_rollouts) for k in self._pending)
+        unplanned = range(self._planned, self._chunks)
+        return sum(min(self.job_rollouts, self.samples - k * self.job_rollouts)
+                   for k in (*self._pending, *unplanned))
 
     def answer(self) -> dict[str, Any]:
         req = self.request

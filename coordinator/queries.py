@@ -1,4 +1,9 @@
-"""The API's query names and how each becomes a plan."""
+"""The API's query names: how each is validated, what it may cost, and how it becomes a plan.
+
+Validation (``PARSERS``) and plan building (``BUILDERS``) are separate steps: the
+coordinator validates a request and estimates its cost (coordinator/admission.py)
+before admitting it, and builds the plan only once it is admitted.
+"""
 
 from __future__ import annotations
 
@@ -37,27 +42,54 @@ class ReportsConditioning:
         return self._with_report(self.plan.on_result(job, outcomes))
 
 
-def stability_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
-    parsed = parse_stability(request, limits)
+def _parse_placement(request: Any, limits: Limits) -> Any:
+    from .placement import parse_placement
+
+    return parse_placement(request, limits)
+
+
+def _parse_explain(request: Any, limits: Limits) -> Any:
+    from .explain import parse_explain
+
+    return parse_explain(request, limits)
+
+
+def _build_stability(parsed: Any, job_rollouts: int) -> QueryPlan:
     return ReportsConditioning(StabilityPlan(parsed, job_rollouts=job_rollouts), parsed.observation)
 
 
-def explain_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
-    from .explain import ExplainPlan, parse_explain
+def _build_placement(parsed: Any, job_rollouts: int) -> QueryPlan:
+    from .placement import make_placement_plan
 
-    parsed = parse_explain(request, limits)
-    return ReportsConditioning(ExplainPlan(parsed, job_rollouts=job_rollouts), parsed.episode.observation)
-
-
-def placement_plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
-    from .placement import make_placement_plan, parse_placement
-
-    parsed = parse_placement(request, limits)
     return ReportsConditioning(make_placement_plan(parsed, job_rollouts=job_rollouts), parsed.observation)
 
 
-PLANNERS: dict[str, Callable[[Any, Limits, int], QueryPlan]] = {
-    "stability": stability_plan,
-    "placement": placement_plan,
-    "explain": explain_plan,
+def _build_explain(parsed: Any, job_rollouts: int) -> QueryPlan:
+    from .explain import ExplainPlan
+
+    return ReportsConditioning(ExplainPlan(parsed, job_rollouts=job_rollouts), parsed.episode.observation)
+
+
+PARSERS: dict[str, Callable[[Any, Limits], Any]] = {
+    "stability": parse_stability,
+    "placement": _parse_placement,
+    "explain": _parse_explain,
 }
+
+BUILDERS: dict[str, Callable[[Any, int], QueryPlan]] = {
+    "stability": _build_stability,
+    "placement": _build_placement,
+    "explain": _build_explain,
+}
+
+
+def _planner(name: str) -> Callable[[Any, Limits, int], QueryPlan]:
+    def plan(request: Any, limits: Limits, job_rollouts: int) -> QueryPlan:
+        return BUILDERS[name](PARSERS[name](request, limits), job_rollouts)
+
+    plan.__name__ = f"{name}_plan"
+    return plan
+
+
+PLANNERS: dict[str, Callable[[Any, Limits, int], QueryPlan]] = {name: _planner(name) for name in PARSERS}
+"""Request dict -> plan in one call (validation and building), for tests and in-process use."""

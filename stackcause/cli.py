@@ -198,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--threads", type=int, default=None, help="executor threads, each with its own engine (default 1)")
+    p.add_argument("--name", default=None,
+                   help="this machine's worker name (default: the host name; with a deploy/ router, the NAME of "
+                        "its worker-NAME credential)")
     p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
                    help="exit when process PID is gone (the embedded farm passes its own pid)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE", help="worker TOML config")
@@ -220,9 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
     _ros_arguments(p)
     p.set_defaults(func=cmd_ros)
 
-    p = sub.add_parser("router", help="run a Zenoh router for several machines")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--config", type=Path, default=None, metavar="FILE", help="zenoh JSON5 config")
+    p = sub.add_parser("router", help="run a Zenoh router for several machines (default: loopback only)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help=f"where to listen (default {DEFAULT_ROUTER_LISTEN}, this machine only)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="zenoh JSON5 config (deploy/router.json5: TLS, passwords, access control)")
+    p.add_argument("--print-acl", action="store_true",
+                   help="print the access control with the per-worker and per-client rules added, and exit")
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("status", help="workers, jobs in flight, throughput and recent errors")
@@ -867,7 +874,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
                                         lease_ms=conf.lease_ms, shared_memory=conf.shared_memory, overrides=conf.zenoh)
         session = open_checked(zconf, conf.zenoh_config)
     with session:
-        worker = Worker(session, backend, threads=threads, backend_options=conf.backend_options).start()
+        worker = Worker(session, backend, threads=threads, backend_options=conf.backend_options,
+                        name=args.name or conf.name).start()
         print(f"worker {worker.worker_id}: backend {backend}, {threads} thread(s)", file=sys.stderr, flush=True)
         if args.parent_pid is not None:
             _stop_when_gone(args.parent_pid)
@@ -890,15 +898,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
     listen = args.listen or conf.listen
     connect = args.connect or conf.connect
     if not listen and not connect:
-        listen = ["tcp/127.0.0.1:7447"]
+        listen = [DEFAULT_ROUTER_LISTEN]
     with _naming(args.config):
         zconf = configfile.zenoh_config(conf.zenoh_config, mode=conf.mode, listen=listen, connect=connect,
                                         shared_memory=conf.shared_memory, overrides=conf.zenoh)
         session = open_checked(zconf, conf.zenoh_config)
     ros_config = _ros_config(args) if args.ros else None
+    # This process is the coordinator alone: hand the GIL between its threads every 1 ms instead of 5, so a thread
+    # busy refusing a flood of requests delays the engine thread (status, other clients) by less.
+    sys.setswitchinterval(0.001)
     with session:
         service = CoordinatorService(session, conf.coordinator).start()
         where = ", ".join(listen or connect)
+        if listen and all("127.0.0.1" in e or "localhost" in e or e.startswith("unixsock") for e in listen):
+            where += " (loopback only)"
         print(f"coordinator serving stackcause/api/v1 on {where} (default backend "
               f"{conf.coordinator.dispatch.default_backend})", file=sys.stderr, flush=True)
         shell = _start_ros_shell(session, ros_config) if ros_config is not None else None
@@ -924,9 +937,6 @@ def cmd_ros(args: argparse.Namespace) -> int:
     """The ROS shell on its own: a Zenoh client of the router the robots and the coordinator share."""
     _catch_stop_signals()
     import zenoh
-
-    from .zenoh_config import make_config
-
     config = _ros_config(args)
     with zenoh.open(make_config(mode="client", connect=args.connect, config_file=args.zenoh_config)) as session:
         shell = _start_ros_shell(session, config)
@@ -937,15 +947,59 @@ def cmd_ros(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def router_config(config_file: Path | None, listen: list[str]) -> tuple[Any, dict[str, Any] | None, list[str], str]:
+    """The router's zenoh config with the per-identity access control added (stackcause/acl.py).
+
+    Returns the config, the access control (None if off), the endpoints and a line saying where it listens."""
+    from . import acl
+    from .zenoh_config import make_config
+
+    if not listen and config_file is None:
+        listen = [DEFAULT_ROUTER_LISTEN]
+    conf = make_config(mode="router", listen=listen, config_file=config_file)
+    endpoints = listen or json.loads(conf.get_json("listen/endpoints"))
+    access = json.loads(conf.get_json("access_control")) if config_file is not None else None
+    if access is not None and access.get("enabled"):
+        dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+        if dictionary:
+            try:
+                users = acl.users_of(dictionary)
+            except OSError as exc:
+                raise StackcauseError(f"cannot read the router's password file {dictionary}: {exc.strerror}",
+                                      field="dictionary_file") from None
+            access = acl.expand_access_control(access, users)
+            conf.insert_json5("access_control", json.dumps(access))
+    else:
+        access = None
+    loopback = all(("127.0.0.1" in e or "[::1]" in e or "localhost" in e or e.startswith("unixsock"))
+                   for e in endpoints)
+    where = ", ".join(endpoints)
+    if loopback:
+        where += " (loopback only: other machines cannot connect; to serve them, pass --listen tcp/0.0.0.0:7447 " \
+                 "or better a --config with TLS and access control, deploy/README.md)"
+    elif access is None:
+        where += " (WARNING: reachable from other machines without access control; see deploy/README.md)"
+    return conf, access, endpoints, where
+
+
 def cmd_router(args: argparse.Namespace) -> int:
+    from . import acl
+    from .zenoh_config import open_checked
+
+    conf, access, endpoints, where = router_config(args.config, list(args.listen))
+    if args.print_acl:
+        print(json.dumps(access, indent=2) if access is not None else "null")
+        return 0
     _catch_stop_signals()
-
-    from .zenoh_config import make_config, open_checked
-
-    listen = args.listen or ([] if args.config else ["tcp/0.0.0.0:7447"])
-    with open_checked(make_config(mode="router", listen=listen, config_file=args.config), args.config):
-        print(f"zenoh router listening on {', '.join(listen) or 'the endpoints in ' + str(args.config)}",
-              file=sys.stderr, flush=True)
+    with open_checked(conf, args.config):
+        print(f"zenoh router listening on {where}", file=sys.stderr, flush=True)
+        if access is not None:
+            names = acl.identities(u for s in access.get("subjects", []) for u in s.get("usernames", []))
+            print(f"access control: {len(names['workers'])} worker machine(s) ({', '.join(names['workers']) or '-'}), "
+                  f"{len(names['clients'])} named client(s)", file=sys.stderr, flush=True)
         _wait_for_signal()
     return 0
 
@@ -953,7 +1007,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     from .client import Client
 
-    with Client(args.connect, config_file=args.zenoh_config, timeout_s=10.0) as client:
+    with Client(args.connect, config_file=args.zenoh_config, timeout_s=10.0, reconnect_s=3.0) as client:
         status = client.status()
     if args.json:
         print(json.dumps(status))
@@ -964,9 +1018,22 @@ def cmd_status(args: argparse.Namespace) -> int:
     for backend, info in sorted(status["backends"].items()):
         print(f"  {backend}: {info['workers']} worker(s), capacity {info['capacity']}")
     for w in status["workers"]:
-        flag = "  (quarantined)" if w["quarantined"] else ""
+        flag = ""
+        if w.get("convicted"):
+            flag = f"  CONVICTED: {w.get('reason', '')}"
+        elif w.get("reason"):
+            flag = f"  quarantined {w.get('quarantined_for_s', 0):g} s: {w['reason']}"
+        elif w["quarantined"]:
+            flag = "  (cooling down)"
         print(f"    {w['id']}  {w['backend']}  capacity {w['capacity']}  in flight {w['jobs_in_flight']}  "
               f"done {w['jobs_done']} jobs / {w['rollouts_done']} rollouts{flag}")
+    v = status.get("verification")
+    if v:
+        print(f"verification: {v['fraction']:.0%} of jobs re-run ({v['compare']}); {v['jobs_verified']} verified, "
+              f"{v['mismatches']} mismatches, {v['workers_convicted']} worker(s) convicted, {v['plans_rebuilt']} "
+              f"plan(s) rebuilt; {status.get('forged_replies', 0)} forged replies ignored")
+    for c in status.get("clients", []):
+        print(f"  client {c['client']}: {c['queries_active']} quer(ies) running, {c['rollouts_given']} rollouts given")
     if status["recent_errors"]:
         print("recent errors:")
         for e in status["recent_errors"][-10:]:

@@ -9,6 +9,7 @@ back as the :mod:`stackcause.errors` class the coordinator raised.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 import uuid
@@ -16,7 +17,15 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from . import defaults, protocol
-from .errors import CoordinatorUnreachable, InvalidInput, QueryTimeout, StackcauseError, from_wire
+from .errors import (
+    Busy,
+    CoordinatorUnreachable,
+    InvalidInput,
+    LimitExceeded,
+    QueryTimeout,
+    StackcauseError,
+    from_wire,
+)
 from .tower import Tower, load_tower
 
 ProgressCallback = Callable[[int, int], None]
@@ -31,6 +40,14 @@ class Client:
 
     Every keyword default is :mod:`stackcause.defaults`, the same as the CLI's
     and the API's (docs/api.md): in particular no noise unless you give it.
+
+    ``identity``: the name this client's queries count against in the farm's fair
+    share, sent as the last chunk of the key (``stackcause/api/v1/<query>/<identity>``);
+    with a deploy/ router only the credential of that name may use it. By default
+    it is read from the config file's user name ``client-<identity>``, and a
+    client without one is identified by its Zenoh session.
+    ``reconnect_s``: how long to keep asking when no coordinator answers.
+    ``retry_busy``: wait out ``busy`` refusals (for the time they name) instead of raising.
     """
 
     def __init__(
@@ -41,10 +58,15 @@ class Client:
         session: Any = None,
         timeout_s: float = defaults.TIMEOUT_S,
         mode: str = "client",
+        reconnect_s: float = 30.0,
+        retry_busy: bool = False,
+        identity: str | None = None,
     ):
         from .zenoh_config import make_config
 
         self.timeout_s = timeout_s
+        self.reconnect_s = reconnect_s
+        self.retry_busy = retry_busy
         self._owns_session = session is None
         if session is None:
             import zenoh
@@ -61,6 +83,12 @@ class Client:
                     field="connect",
                 ) from None
         self.session = session
+        self._session_id = str(session.zid())
+        if identity is None and config_file is not None:
+            identity = _credential_name(config_file)
+        if identity is not None and not protocol.valid_name(identity):
+            raise InvalidInput(f"a client identity is one plain key chunk, got {identity!r}", field="identity")
+        self.identity = identity
 
     def close(self) -> None:
         if self._owns_session and self.session is not None:
@@ -175,10 +203,53 @@ class Client:
               timeout_s: float | None = None, client_id: str | None = None) -> dict[str, Any]:
         """Send one request and wait for its answer (or raise its error).
 
+        The request carries a random id. If no coordinator answers (it, or the router, is restarting), the same
+        request with the same id is sent again, with back-off, for up to ``reconnect_s`` (within the timeout): the
+        coordinator runs a query at most once per id and, once restarted, reruns it from its seed, so the answer
+        is the same. With ``retry_busy`` a ``busy`` refusal is retried after the ``retry_after_s`` it names.
         If the answer does not come in time (``timeout_s``, default the client's) or the wait is interrupted,
         the query is cancelled on the coordinator, so the farm does not keep working for nobody. ``client_id``
         (default a random UUID) is the id another thread can :meth:`cancel` the query by."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
+        payload = protocol.encode_message(request)
+        if len(payload) > protocol.MAX_REQUEST_BYTES:
+            raise LimitExceeded(f"the request is {len(payload)} bytes; the limit is {protocol.MAX_REQUEST_BYTES}",
+                                limit=protocol.MAX_REQUEST_BYTES)
+        client_id = client_id or uuid.uuid4().hex  # the query's id: for cancelling it, and retrying it without a rerun
+        deadline = time.monotonic() + timeout
+        unanswered_since: float | None = None
+        delay = 0.1
+        while True:
+            remaining = deadline - time.monotonic()
+            box = self._get_once(name, payload, client_id, progress, max(0.05, remaining))
+            if "error" in box:
+                error = box["error"]
+                wait = error.details.get("retry_after_s") if isinstance(error, Busy) else None
+                if self.retry_busy and isinstance(wait, (int, float)) and time.monotonic() + wait < deadline:
+                    time.sleep(float(wait))
+                    continue
+                raise error
+            if "answer" in box:
+                return box["answer"]
+            now = time.monotonic()
+            if box.get("timeout") or now >= deadline:
+                if name not in ("status", "cancel"):
+                    self.cancel(client_id)
+                raise QueryTimeout(f"no answer to {name!r} within {timeout:g} s (cancelled on the coordinator)")
+            # No reply at all: no coordinator is serving, or it or the router just restarted. Ask again, same id.
+            unanswered_since = now if unanswered_since is None else unanswered_since
+            if now - unanswered_since >= self.reconnect_s:
+                raise CoordinatorUnreachable(f"no coordinator answered on {self._key(name)} "
+                                             f"(tried for {now - unanswered_since:.1f} s)")
+            time.sleep(min(delay, max(0.0, deadline - now)))
+            delay = min(2.0, delay * 2)
+
+    def _key(self, name: str) -> str:
+        return protocol.api_key(name, self.identity)
+
+    def _get_once(self, name: str, payload: bytes, client_id: str, progress: ProgressCallback | None,
+                  timeout: float) -> dict[str, Any]:
+        """One Zenoh get of the query: the box holds ``answer``, ``error``, ``timeout`` or nothing (no reply)."""
         import zenoh
 
         done = threading.Event()
@@ -204,13 +275,12 @@ class Client:
                     else:
                         box["error"] = StackcauseError(text)
 
-        client_id = client_id or uuid.uuid4().hex  # lets this client cancel the query if it stops waiting
-        selector = protocol.api_key(name) + f"?id={client_id}" + (";progress=true" if progress is not None else "")
-        started = time.monotonic()
+        selector = (self._key(name) + f"?id={client_id};client={self._session_id}"
+                    + (";progress=true" if progress is not None else ""))
         self.session.get(
             selector,
             zenoh.handlers.Callback(on_reply, done.set),
-            payload=protocol.encode_message(request),
+            payload=payload,
             encoding=zenoh.Encoding(protocol.MSGPACK_ENCODING),
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=timeout,
@@ -221,15 +291,7 @@ class Client:
             if name not in ("status", "cancel"):
                 self.cancel(client_id)
             raise
-        if "error" in box:
-            raise box["error"]
-        if "answer" in box:
-            return box["answer"]
-        if box.get("timeout") or time.monotonic() - started >= timeout:
-            if name not in ("status", "cancel"):
-                self.cancel(client_id)
-            raise QueryTimeout(f"no answer to {name!r} within {timeout:g} s (cancelled on the coordinator)")
-        raise CoordinatorUnreachable(f"no coordinator answered on {protocol.api_key(name)}")
+        return box
 
     def cancel(self, client_id: str, timeout_s: float = 2.0) -> bool:
         """Ask the coordinator to stop the query this client sent with ``client_id``; True if it was running."""
@@ -249,6 +311,17 @@ def load_json_file(path: str | Path, field: str) -> Any:
         raise InvalidInput(f"cannot read {path}: {exc.strerror}", field=field) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InvalidInput(f"{path} is not valid JSON: {exc}", field=field) from None
+def _credential_name(config_file: str | Path) -> str | None:
+    """``NAME`` if the zenoh config file authenticates as user ``client-NAME`` (deploy/make-dev-ca.sh's naming)."""
+    try:
+        import zenoh
+
+        user = json.loads(zenoh.Config.from_file(str(config_file)).get_json("transport/auth/usrpwd/user"))
+    except Exception:
+        return None
+    if isinstance(user, str) and user.startswith("client-") and protocol.valid_name(user[len("client-"):]):
+        return user[len("client-"):]
+    return None
 
 
 def _is_json(encoding: Any) -> bool:

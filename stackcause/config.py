@@ -4,6 +4,7 @@ Worker::
 
     backend = "mujoco"          # or "pybullet", or a third-party plugin's name
     threads = 1
+    name = "gpu-box-3"          # the machine's worker name (default: the host name)
     connect = ["tcp/10.0.0.1:7447"]
     lease_ms = 2000             # how soon a silently lost link is noticed
     zenoh_config = "worker.json5"   # optional: TLS, credentials (zenoh's own format)
@@ -52,6 +53,7 @@ ZenohMode = Literal["peer", "client", "router"]
 class WorkerConfig:
     backend: str = defaults.BACKEND
     threads: int = 1
+    name: str | None = None  # the machine's worker name (default: the host name); deploy/: its credential's NAME
     mode: ZenohMode = "peer"
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)

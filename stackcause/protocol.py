@@ -33,42 +33,70 @@ API_PREFIX = f"stackcause/api/v{API_VERSION}"
 QUERY_NAMES = ("stability", "placement", "explain", "status")
 WORKERS_PREFIX = "stackcause/workers"
 
-MAX_REQUEST_BYTES = 4 * 1024 * 1024
+MAX_REQUEST_BYTES = 256 * 1024
+MAX_MESSAGE_BYTES = 8 * 1024 * 1024
+"""The transport's ``max_message_size`` in every shipped configuration: Zenoh drops a larger message while
+reassembling it, before it is ever held whole (a request is at most MAX_REQUEST_BYTES; a job of 25 rollouts of
+a 32-block tower is about 45 KB)."""
 JSON_ENCODINGS = ("application/json", "text/json")
 MSGPACK_ENCODING = "application/msgpack"
 
 
-def api_key(name: str) -> str:
-    return f"{API_PREFIX}/{name}"
-
-
-def worker_token_key(worker_id: str, backend: str, capacity: int) -> str:
-    """Liveliness token of a worker: its id, backend and capacity in the key."""
-    return f"{WORKERS_PREFIX}/{worker_id}/{backend}/{capacity}"
+def api_key(name: str, client: str | None = None) -> str:
+    """The key of query ``name``; with ``client``, the form the router's access control binds to that credential."""
+    return f"{API_PREFIX}/{name}" + (f"/{client}" if client else "")
 
 
 MAX_WORKER_CAPACITY = 256
 _NAME_CHUNK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+_INCARNATION = re.compile(r"([0-9]{1,10})-([0-9a-f]{1,32})")
 
 
-def parse_worker_token(key: str) -> tuple[str, str, int] | None:
-    """``(id, backend, capacity)`` of a worker's token, or None for anything else.
+def valid_name(name: str) -> bool:
+    """A worker or client name: one plain key chunk (no wildcard, no separator)."""
+    return isinstance(name, str) and bool(_NAME_CHUNK.fullmatch(name))
 
-    Zenoh's access control decides *who* may declare tokens under
-    ``stackcause/workers/**`` but not what the chunks say, so this also refuses
-    ids and backends that are not plain names (a ``*`` id would turn the job key
-    into a wildcard reaching every worker) and capacities outside
+
+def worker_id_for(name: str, pid: int, zid: str) -> str:
+    """``<name>/<pid>-<zid>``: the machine's name (its credential, in deploy/) and this process's Zenoh session."""
+    return f"{name}/{pid}-{zid}"
+
+
+def worker_token_key(worker_id: str, backend: str, capacity: int) -> str:
+    """Liveliness token of a worker: its id (name and incarnation), backend and capacity in the key."""
+    return f"{WORKERS_PREFIX}/{worker_id}/{backend}/{capacity}"
+
+
+@dataclass(frozen=True)
+class WorkerToken:
+    worker_id: str  # "<name>/<pid>-<zid>"
+    name: str
+    pid: int
+    zid: str  # the Zenoh session that must hold the token and answer the worker's jobs
+    backend: str
+    capacity: int
+
+
+def parse_worker_token(key: str) -> WorkerToken | None:
+    """The worker a liveliness token announces, or None for anything else.
+
+    Zenoh's access control decides *who* may declare tokens (in deploy/, each
+    worker machine only under its own name) but not what the chunks say, so
+    this also refuses names and backends that are not plain names (a ``*``
+    would turn the job key into a wildcard reaching every worker), an
+    incarnation that is not ``<pid>-<zid>`` and capacities outside
     1..MAX_WORKER_CAPACITY (a huge one would draw every job to one token).
     """
     parts = key.split("/")
-    if len(parts) != 5 or "/".join(parts[:2]) != WORKERS_PREFIX:
+    if len(parts) != 6 or "/".join(parts[:2]) != WORKERS_PREFIX:
         return None
-    worker_id, backend, capacity = parts[2], parts[3], parts[4]
-    if not (_NAME_CHUNK.fullmatch(worker_id) and _NAME_CHUNK.fullmatch(backend) and capacity.isdigit()):
+    name, incarnation, backend, capacity = parts[2:]
+    match = _INCARNATION.fullmatch(incarnation)
+    if not (valid_name(name) and match and valid_name(backend) and capacity.isdigit()):
         return None
     if not 1 <= int(capacity) <= MAX_WORKER_CAPACITY:
         return None
-    return worker_id, backend, int(capacity)
+    return WorkerToken(f"{name}/{incarnation}", name, int(match.group(1)), match.group(2), backend, int(capacity))
 
 
 def worker_jobs_key(worker_id: str) -> str:
@@ -86,31 +114,55 @@ def is_json_encoding(encoding: str | None) -> bool:
 # --- the query API -----------------------------------------------------------------
 
 
+MAX_REQUEST_ITEMS = 20_000
+"""Values (numbers, strings, list and map entries) a JSON request may hold, counted before it is parsed."""
+MAX_REQUEST_ARRAY = 4096
+MAX_REQUEST_MAP = 1024
+MAX_REQUEST_STRING = 64 * 1024
+
+
 def decode_request(payload: bytes | None, encoding: str | None) -> Any:
-    """Decode a request body; malformed bytes raise InvalidInput (code ``malformed``)."""
+    """Decode a request body; malformed bytes raise InvalidInput (code ``malformed``).
+
+    Size limits come first and are cheap, so that no request holds a decoding thread (and the GIL) for long: at most
+    MAX_REQUEST_BYTES, and no MessagePack list, map or string longer than MAX_REQUEST_ARRAY, MAX_REQUEST_MAP and
+    MAX_REQUEST_STRING; a JSON body's separators are counted (MAX_REQUEST_ITEMS) before it is parsed. The largest
+    request the API has use for (a 64-block tower, 256 candidates) is a few tens of KB."""
     if payload is None or len(payload) == 0:
         raise MalformedPayload("the request has no payload; send a MessagePack or JSON map")
     if len(payload) > MAX_REQUEST_BYTES:
         raise LimitExceeded(
             f"the request is {len(payload)} bytes; the limit is {MAX_REQUEST_BYTES}", field=None, limit=MAX_REQUEST_BYTES
         )
+    raw = bytes(payload)
     if is_json_encoding(encoding):
+        items = raw.count(b",") + raw.count(b":") + 1
+        if items > MAX_REQUEST_ITEMS:
+            raise LimitExceeded(f"the request holds about {items} values; the limit is {MAX_REQUEST_ITEMS}",
+                                limit=MAX_REQUEST_ITEMS)
         try:
-            return json.loads(bytes(payload).decode("utf-8"))
+            return json.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, ValueError, RecursionError) as exc:
             raise MalformedPayload(f"the request is not valid JSON: {exc}") from None
     try:
         return msgpack.unpackb(
-            bytes(payload),
+            raw,
             raw=False,
             strict_map_key=False,
-            max_str_len=1 << 20,
-            max_bin_len=1 << 20,
-            max_array_len=1 << 16,
-            max_map_len=1 << 12,
+            max_str_len=MAX_REQUEST_STRING,
+            max_bin_len=MAX_REQUEST_STRING,
+            max_array_len=MAX_REQUEST_ARRAY,
+            max_map_len=MAX_REQUEST_MAP,
             max_ext_len=0,
         )
-    except (ValueError, msgpack.exceptions.ExtraData, msgpack.exceptions.UnpackException, RecursionError) as exc:
+    except ValueError as exc:
+        if "exceeds max" in str(exc):
+            raise LimitExceeded(f"the request has a list, map or string over the size limits ({exc}); lists hold at "
+                                f"most {MAX_REQUEST_ARRAY} items, maps {MAX_REQUEST_MAP}, strings "
+                                f"{MAX_REQUEST_STRING} bytes") from None
+        raise MalformedPayload(f"the request is not valid MessagePack ({type(exc).__name__}); JSON needs encoding "
+                               "application/json") from None
+    except (msgpack.exceptions.ExtraData, msgpack.exceptions.UnpackException, RecursionError) as exc:
         kind = "truncated or has trailing bytes" if isinstance(exc, msgpack.exceptions.ExtraData) else "not valid MessagePack"
         raise MalformedPayload(f"the request is {kind} ({type(exc).__name__}); JSON needs encoding application/json") from None
     except Exception as exc:  # msgpack raises a few odd types (StackError, TypeError on unhashable keys)
@@ -178,11 +230,18 @@ def encode_job(job_id: str, backend: str, scene: Scene, poses: np.ndarray, setti
 
 
 def decode_job(payload: bytes) -> JobMessage:
-    msg = msgpack.unpackb(bytes(payload), raw=False)
+    msg = msgpack.unpackb(bytes(payload), raw=False, max_bin_len=MAX_MESSAGE_BYTES, max_array_len=1 << 12,
+                          max_map_len=64, max_str_len=1 << 12, max_ext_len=0)
     bodies = tuple(BlockBody(str(r[0]), (float(r[1]), float(r[2]), float(r[3])), float(r[4]), float(r[5])) for r in msg["scene"])
     rollouts = int(msg["rollouts"])
     poses = np.frombuffer(msg["poses"], dtype="<f8").reshape(rollouts, len(bodies), POSE_WIDTH)
     return JobMessage(str(msg["job"]), str(msg["backend"]), Scene(bodies), poses, SimSettings.from_dict(msg["settings"]))
+
+
+def result_bytes_bound(rollouts: int, blocks: int, final_poses: bool) -> int:
+    """The most bytes an honest result of such a job can take (checked before decoding a reply)."""
+    per_rollout = 1 + blocks + 3 * 8 + 8 + (blocks * POSE_WIDTH * 8 if final_poses else 0)
+    return 4096 + rollouts * per_rollout
 
 
 def encode_result(job_id: str, worker_id: str, outcomes: RolloutOutcomes, compute_s: float) -> bytes:
@@ -208,17 +267,33 @@ def encode_result(job_id: str, worker_id: str, outcomes: RolloutOutcomes, comput
 
 
 def decode_result(payload: bytes) -> ResultMessage:
-    msg = msgpack.unpackb(bytes(payload), raw=False)
+    """Decode a worker's result, checking every array against the rollout and block counts it states.
+
+    Raises ValueError for anything malformed; whether the counts fit the job sent is the dispatcher's check."""
+    msg = msgpack.unpackb(bytes(payload), raw=False, max_bin_len=MAX_MESSAGE_BYTES, max_array_len=16,
+                          max_map_len=32, max_str_len=1 << 10, max_ext_len=0)
+    if not isinstance(msg, dict):
+        raise ValueError(f"a result must be a map, got {type(msg).__name__}")
     r, n = int(msg["rollouts"]), int(msg["blocks"])
+    if not (0 <= r <= 1 << 20 and 0 <= n <= 1 << 10):
+        raise ValueError(f"implausible counts: {r} rollouts of {n} blocks")
+
+    def array(name: str, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+        raw = msg[name]
+        if not isinstance(raw, (bytes, bytearray)):
+            raise ValueError(f"{name} must be binary, got {type(raw).__name__}")
+        width = np.dtype(dtype).itemsize
+        if len(raw) != width * math.prod(shape):
+            raise ValueError(f"{name} has {len(raw) // width} values, expected {math.prod(shape)} for shape {shape}")
+        return np.frombuffer(raw, dtype=dtype).reshape(shape).copy()
+
     final = msg.get("final_poses")
     outcomes = RolloutOutcomes(
-        fell=np.frombuffer(msg["fell"], dtype=np.uint8).astype(bool),
-        block_fell=np.frombuffer(msg["block_fell"], dtype=np.uint8).astype(bool).reshape(r, n),
-        max_displacement_m=np.frombuffer(msg["max_displacement_m"], dtype="<f8").copy(),
-        max_tilt_deg=np.frombuffer(msg["max_tilt_deg"], dtype="<f8").copy(),
-        sim_time_s=np.frombuffer(msg["sim_time_s"], dtype="<f8").copy(),
-        final_poses=None if final is None else np.frombuffer(final, dtype="<f8").reshape(r, n, POSE_WIDTH).copy(),
+        fell=array("fell", "u1", (r,)).astype(bool),
+        block_fell=array("block_fell", "u1", (r, n)).astype(bool),
+        max_displacement_m=array("max_displacement_m", "<f8", (r,)),
+        max_tilt_deg=array("max_tilt_deg", "<f8", (r,)),
+        sim_time_s=array("sim_time_s", "<f8", (r,)),
+        final_poses=None if final is None else array("final_poses", "<f8", (r, n, POSE_WIDTH)),
     )
-    if len(outcomes) != r:
-        raise ValueError(f"result for {msg['job']} has {len(outcomes)} rollouts, expected {r}")
     return ResultMessage(str(msg["job"]), str(msg["worker"]), outcomes, float(msg.get("compute_s", 0.0)))

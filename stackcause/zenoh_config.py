@@ -1,9 +1,12 @@
 """Zenoh session configuration shared by every role.
 
-Explicit by design: mode, listen and connect endpoints are always set, and
+Explicit by design: mode, listen and connect endpoints are always set,
 multicast scouting is off unless a config file turns it on, so a process never
-discovers (or is discovered by) anything it was not told about. Zenoh is
-imported only when a config is built.
+discovers (or is discovered by) anything it was not told about, and the
+largest message a session accepts is
+:data:`stackcause.protocol.MAX_MESSAGE_BYTES` unless a config file says
+otherwise, so an oversized message is dropped while Zenoh reassembles it rather
+than held whole. Zenoh is imported only when a config is built.
 """
 
 from __future__ import annotations
@@ -82,6 +85,10 @@ def make_config(
         settings.append(("connect/endpoints", json.dumps(list(connect))))
     if "multicast" not in file_text:
         settings.append(("scouting/multicast/enabled", "false"))
+    if "max_message_size" not in file_text:
+        from .protocol import MAX_MESSAGE_BYTES
+
+        settings.append(("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES)))
     if lease_ms is not None:
         settings.append(("transport/link/tx/lease", str(int(lease_ms))))
     if shared_memory is not None:
@@ -93,6 +100,14 @@ def make_config(
         except zenoh.ZError as exc:
             raise InvalidInput(f"zenoh refuses {value}: {zenoh_error_text(exc)}", field=path) from None
     return conf
+
+
+def private_unix_endpoint(directory: str | Path) -> str:
+    """A unix-socket endpoint in ``directory`` (made 0700): only its owner (and root) can connect to it."""
+    import os
+
+    os.chmod(directory, 0o700)
+    return f"unixsock-stream/{Path(directory) / 'farm.sock'}"
 
 
 def open_checked(conf: Any, config_file: str | Path | None = None) -> Any:

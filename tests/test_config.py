@@ -10,7 +10,8 @@ def test_the_shipped_worker_and_coordinator_configs_load(repo_root):
     worker = config.load_worker_config(repo_root / "deploy/worker.toml")
     assert worker.backend == "mujoco" and worker.lease_ms == 2000
     coordinator = config.load_coordinator_config(repo_root / "deploy/coordinator.toml")
-    assert coordinator.coordinator.dispatch.max_active_queries == 16
+    assert coordinator.coordinator.dispatch.max_active_queries == 64
+    assert coordinator.coordinator.dispatch.verify_fraction == 0.0
     assert coordinator.coordinator.limits.max_samples == 20000
     assert coordinator.listen == ["tcp/127.0.0.1:7447"]
 
@@ -43,15 +44,74 @@ def test_the_shipped_farm_configs_load(repo_root):
     worker = config.load_worker_config(repo_root / "deploy/worker-tls.toml")
     assert worker.mode == "client" and worker.connect[0].startswith("tls/") and worker.shared_memory is False
     # One file for a worker machine: its zenoh settings, with paths relative to the file.
-    assert worker.zenoh["transport/link/tls/connect_certificate"] == str(repo_root / "deploy/certs/worker.pem")
+    assert worker.zenoh["transport/link/tls/connect_certificate"] == str(
+        repo_root / "deploy/certs/worker-CHANGE-ME-name.pem")
     assert worker.zenoh["transport/link/tls/enable_mtls"] is True
-    assert worker.zenoh["transport/auth/usrpwd/user"] == "worker"
+    assert worker.zenoh["transport/auth/usrpwd/user"] == "worker-CHANGE-ME-name" and worker.name == "CHANGE-ME-name"
     zconf = config.zenoh_config(worker.zenoh_config, mode=worker.mode, connect=worker.connect,
                                 lease_ms=worker.lease_ms, shared_memory=worker.shared_memory, overrides=worker.zenoh)
     assert '"enable_mtls":true' in zconf.get_json("transport/link/tls")
     assert zconf.get_json("transport/link/tx/lease") == "2000"
     coordinator = config.load_coordinator_config(repo_root / "deploy/coordinator-tls.toml")
     assert coordinator.mode == "client" and coordinator.zenoh_config == str(repo_root / "deploy/coordinator.json5")
+    assert coordinator.coordinator.dispatch.identities == "credential"
+    assert 0 < coordinator.coordinator.dispatch.verify_fraction < 1
+
+
+def test_every_shipped_config_bounds_the_message_size(repo_root):
+    """So an oversized request is dropped while Zenoh reassembles it, never held whole."""
+    import zenoh
+
+    from stackcause.protocol import MAX_MESSAGE_BYTES
+
+    for name in ("router.json5", "coordinator.json5", "client.json5"):
+        conf = zenoh.Config.from_file(str(repo_root / "deploy" / name))
+        assert conf.get_json("transport/link/rx/max_message_size") == str(MAX_MESSAGE_BYTES), name
+    for name in ("worker.toml", "worker-tls.toml"):
+        assert config.load_worker_config(repo_root / "deploy" / name).zenoh[
+            "transport/link/rx/max_message_size"] == MAX_MESSAGE_BYTES, name
+    assert config.load_coordinator_config(repo_root / "deploy/coordinator.toml").zenoh[
+        "transport/link/rx/max_message_size"] == MAX_MESSAGE_BYTES
+    # The TLS coordinator takes it from coordinator.json5 (above); without any file it is the default too.
+    from stackcause.zenoh_config import make_config
+
+    assert make_config().get_json("transport/link/rx/max_message_size") == str(MAX_MESSAGE_BYTES)
+
+
+def test_the_router_gives_every_worker_machine_and_named_client_rules_of_its_own(repo_root, tmp_path):
+    from stackcause.cli import router_config
+
+    text = (repo_root / "deploy/router.json5").read_text().replace("/etc/stackcause/passwords.txt",
+                                                                    str(tmp_path / "passwords.txt"))
+    (tmp_path / "router.json5").write_text(text)
+    (tmp_path / "passwords.txt").write_text("coordinator:x\nclient:y\nworker-gpu-3:z\nworker-w1:a\nclient-robot1:b\n")
+    conf, access, endpoints, where = router_config(tmp_path / "router.json5", [])
+    assert endpoints == ["tls/0.0.0.0:7447"] and "WARNING" not in where
+    subjects = {s["id"]: s for s in access["subjects"]}
+    assert subjects["worker-gpu-3"] == {"id": "worker-gpu-3", "cert_common_names": ["stackcause-worker-gpu-3"],
+                                        "usernames": ["worker-gpu-3"]}
+    rules = {r["id"]: r for r in access["rules"]}
+    policy = {p["id"]: p for p in access["policies"]}["worker-gpu-3"]
+    keys = {k for rid in policy["rules"] for k in rules[rid]["key_exprs"]}
+    assert keys == {"stackcause/workers/gpu-3/*/*/*", "stackcause/workers/gpu-3/*/jobs",
+                    "stackcause/workers/gpu-3/*/cancel"}
+    assert rules["client-robot1-ask"]["key_exprs"] == ["stackcause/api/v1/*/robot1"]
+    import json as _json
+
+    running = _json.loads(conf.get_json("access_control"))  # what the router runs with
+    assert [s["id"] for s in running["subjects"]] == [s["id"] for s in access["subjects"]]
+    assert [r["id"] for r in running["rules"]] == [r["id"] for r in access["rules"]]
+    (tmp_path / "passwords.txt").write_text("worker-a*b:x\n")
+    with pytest.raises(InvalidInput, match="worker-a"):
+        router_config(tmp_path / "router.json5", [])
+
+
+def test_the_router_alone_listens_on_loopback_and_says_so():
+    from stackcause.cli import router_config
+
+    conf, access, endpoints, where = router_config(None, [])
+    assert endpoints == ["tcp/127.0.0.1:7447"] and "loopback only" in where and access is None
+    assert "WARNING" in router_config(None, ["tcp/0.0.0.0:7447"])[3]
 
 
 def test_the_shipped_zenoh_files_parse_and_the_router_denies_by_default(repo_root):
@@ -80,10 +140,14 @@ def test_a_zenoh_table_in_toml_flattens_to_paths(tmp_path):
 
 
 def test_worker_tokens_that_are_not_plain_names_are_refused():
-    from stackcause.protocol import parse_worker_token
+    from stackcause.protocol import WorkerToken, parse_worker_token
 
-    assert parse_worker_token("stackcause/workers/host-12-ab/mujoco/2") == ("host-12-ab", "mujoco", 2)
-    for key in ("stackcause/workers/*/mujoco/1", "stackcause/workers/**/mujoco/1", "stackcause/workers/a/muj$*/1",
-                "stackcause/workers/a/mujoco/0", "stackcause/workers/a/mujoco/100000", "stackcause/workers/a/mujoco/-1",
-                "stackcause/workers/a/mujoco/x", "stackcause/workers/a/jobs", "stackcause/workers/a/b/1/2"):
+    assert parse_worker_token("stackcause/workers/host-1/12-ab09/mujoco/2") == WorkerToken(
+        "host-1/12-ab09", "host-1", 12, "ab09", "mujoco", 2)
+    for key in ("stackcause/workers/*/12-ab/mujoco/1", "stackcause/workers/**/mujoco/1",
+                "stackcause/workers/a/12-ab/muj$*/1", "stackcause/workers/a/12-ab/mujoco/0",
+                "stackcause/workers/a/12-ab/mujoco/100000", "stackcause/workers/a/12-ab/mujoco/-1",
+                "stackcause/workers/a/12-ab/mujoco/x", "stackcause/workers/a/12-ab/jobs",
+                "stackcause/workers/a/b/1/2/3", "stackcause/workers/a/*/mujoco/1", "stackcause/workers/a/12-XY/mujoco/1",
+                "stackcause/workers/a/12/mujoco/1", "stackcause/workers/host-12-ab/mujoco/2"):
         assert parse_worker_token(key) is None, key

@@ -59,7 +59,7 @@ def in_process(name: str, request: dict) -> dict:
 
 def same_answer(farm: dict, reference: dict) -> None:
     for key in set(farm) | set(reference):
-        if key in ("elapsed_s", "query_id", "timings", "wall_s"):
+        if key in ("elapsed_s", "query_id", "timings", "wall_s", "repeated"):
             continue
         assert farm.get(key) == reference.get(key), key
 
@@ -180,33 +180,44 @@ def _netns_unavailable() -> str | None:
 # --- configuration: the shipped deploy/ files, with paths and the router address -----------
 
 
+WORKERS = ("w1", "w2", "w3", "w4")  # w1, w2 honest; w3 and w4 are the identities the hostile probes are given
+
+
 def write_configs(d: Path) -> None:
-    make = subprocess.run([str(REPO / "deploy/make-dev-ca.sh"), str(d / "certs"), f"{SUBNET}.1"],
-                          capture_output=True, text=True, timeout=60)
-    assert make.returncode == 0, make.stderr
+    """What deploy/README.md says to do: make-dev-ca.sh for the CA and every identity, then the shipped files."""
+    certs = d / "certs"
+    for args in ([f"{SUBNET}.1"], *(["--worker", w] for w in WORKERS)):
+        make = subprocess.run([str(REPO / "deploy/make-dev-ca.sh"), str(certs), *args],
+                              capture_output=True, text=True, timeout=60)
+        assert make.returncode == 0, make.stderr
     other = subprocess.run([str(REPO / "deploy/make-dev-ca.sh"), str(d / "other-ca"), f"{SUBNET}.1"],
                            capture_output=True, text=True, timeout=60)
     assert other.returncode == 0, other.stderr
-    (d / "passwords.txt").write_text("".join(f"{r}:CHANGE-ME-{r}\n" for r in ("client", "coordinator", "worker")))
+    passwords = dict(line.split(":", 1) for line in (certs / "passwords.txt").read_text().split())
+    shutil.copy(certs / "passwords.txt", d / "passwords.txt")
 
-    def rewrite(src: str, dst: str) -> str:
-        text = (REPO / "deploy" / src).read_text()
+    def rewrite(text: str, dst: str) -> str:
         text = text.replace("/etc/stackcause", str(d)).replace("tls/stackcause-router:7447", ROUTER)
         (d / dst).write_text(text)
         return text
 
-    rewrite("router.json5", "router.json5")
-    rewrite("coordinator.json5", "coordinator.json5")
-    rewrite("coordinator-tls.toml", "coordinator.toml")
-    rewrite("worker-tls.toml", "worker.toml")
-    client = rewrite("client.json5", "client.json5")
+    rewrite((REPO / "deploy/router.json5").read_text(), "router.json5")
+    rewrite((certs / "coordinator.json5").read_text(), "coordinator.json5")
+    coordinator = rewrite((REPO / "deploy/coordinator-tls.toml").read_text(), "coordinator.toml")
+    # For the lying machine: every job checked (deploy/ ships 0.05), so that it is caught in its first query.
+    assert "verify_fraction = 0.05" in coordinator
+    (d / "coordinator-check-all.toml").write_text(coordinator.replace("verify_fraction = 0.05", "verify_fraction = 1.0"))
+    for w in WORKERS:
+        rewrite((certs / f"worker-{w}.toml").read_text(), f"worker-{w}.toml")
+    client = rewrite((certs / "client.json5").read_text(), "client.json5")
     # Wrong on purpose: a certificate from another CA, a wrong password, another role's user.
     (d / "client-other-ca.json5").write_text(client.replace(f"{d}/certs/client.", f"{d}/other-ca/client."))
-    (d / "client-bad-password.json5").write_text(client.replace("CHANGE-ME-client", "guess"))
-    (d / "client-as-worker.json5").write_text(client.replace('user: "client"', 'user: "worker"')
-                                              .replace("CHANGE-ME-client", "CHANGE-ME-worker"))
-    worker_json5 = client.replace("/certs/client.", "/certs/worker.").replace('user: "client"', 'user: "worker"')
-    (d / "worker-probe.json5").write_text(worker_json5.replace("CHANGE-ME-client", "CHANGE-ME-worker"))
+    (d / "client-bad-password.json5").write_text(client.replace(passwords["client"], "guess"))
+    (d / "client-as-worker.json5").write_text(client.replace('user: "client"', 'user: "worker-w2"')
+                                              .replace(passwords["client"], passwords["worker-w2"]))
+    for w in WORKERS:  # a worker machine's credential, for probes that misbehave with it
+        probe = client.replace("/certs/client.", f"/certs/worker-{w}.").replace('user: "client"', f'user: "worker-{w}"')
+        (d / f"worker-{w}-probe.json5").write_text(probe.replace(passwords["client"], passwords[f"worker-{w}"]))
     (d / "probe.py").write_text(PROBE)
 
 
@@ -222,13 +233,14 @@ PROBE = textwrap.dedent('''
     client = Client(sys.argv[3], config_file=config, timeout_s=120)
     lock = threading.Lock()
     held, counts = [], {}
+    wid = None  # the worker id a "work" probe announces
 
     def say(obj):
         with lock:
             sys.stdout.write(json.dumps(obj) + "\\n"); sys.stdout.flush()
 
     def present(pid):
-        return any(f"-{pid}-" in w["id"] for w in client.status()["workers"])
+        return any(f"/{pid}-" in w["id"] for w in client.status()["workers"])
 
     def fake(tag):
         def on_query(query):
@@ -236,6 +248,24 @@ PROBE = textwrap.dedent('''
             with query:
                 query.reply(query.key_expr, b"forged")
         return on_query
+
+    def worker_answering(how):
+        """Announce this session as a worker of machine NAME and answer every job 'fell' or with an error."""
+        import msgpack, os, struct
+        def on_job(query):
+            counts["jobs"] = counts.get("jobs", 0) + 1
+            with query:
+                job = msgpack.unpackb(query.payload.to_bytes())
+                r, n = job["rollouts"], len(job["scene"])
+                if how == "error":
+                    query.reply_err(msgpack.packb({"code": "simulation_failed", "message": "engine raised"}))
+                    return
+                d = lambda v: struct.pack(f"<{r}d", *([v] * r))
+                query.reply(query.key_expr, msgpack.packb({
+                    "v": 1, "job": job["job"], "worker": wid, "rollouts": r, "blocks": n, "fell": b"\\x01" * r,
+                    "block_fell": b"\\x01" * (r * n), "max_displacement_m": d(0.3), "max_tilt_deg": d(90.0),
+                    "sim_time_s": d(0.05), "final_poses": None, "compute_s": 0.0}))
+        return on_job
 
     def handle(msg):
         op = msg["op"]
@@ -261,6 +291,43 @@ PROBE = textwrap.dedent('''
                 return {"ok": True}
             if op == "counts":
                 return {"ok": dict(counts)}
+            if op == "work":  # a worker of its own credential's name, that lies or fails
+                global wid
+                import os
+                s = client.session
+                wid = f"{msg['name']}/{os.getpid()}-{s.zid()}"
+                held.append(s.declare_queryable(f"stackcause/workers/{wid}/jobs", worker_answering(msg["how"])))
+                held.append(s.liveliness().declare_token(f"stackcause/workers/{wid}/mujoco/1"))
+                return {"ok": wid}
+            if op == "flood":  # issue 13's hostile mix, from 2 threads, for a while; returns the reply codes
+                import msgpack
+                block = lambda k: {"name": f"b{k}", "size": [0.05] * 3, "mass": 0.1, "position": [0, 0, 0.025 + 0.05 * k]}
+                mix = [("stability", msgpack.packb({"tower": {"blocks": [block(k) for k in range(64)]}, "samples": 20000})),
+                       ("placement", msgpack.packb({"tower": {"blocks": [block(k) for k in range(5)]},
+                                                    "block": {"size": [0.05] * 3, "mass": 0.1}, "grid": 25,
+                                                    "yaws": [0.1 * k for k in range(16)], "samples_per_candidate": 1000,
+                                                    "exhaustive": True})),
+                       ("stability", msgpack.packb({"tower": {"blocks": [block(k) for k in range(10)]}, "samples": 20000,
+                                                    "settings": {"horizon_s": 20.0}})),
+                       ("stability", b"\\xc1" * 300_000)]
+                codes, stop_at = {}, time.monotonic() + msg["seconds"]
+                def flood(k):
+                    i = k
+                    while time.monotonic() < stop_at:
+                        name, payload = mix[i % len(mix)]
+                        i += 1
+                        for r in client.session.get(f"stackcause/api/v1/{name}", payload=payload, timeout=30):
+                            code = "ok" if r.ok is not None else msgpack.unpackb(r.err.payload.to_bytes()).get("code")
+                            with lock:
+                                codes[code] = codes.get(code, 0) + 1
+                threads = [threading.Thread(target=flood, args=(k,)) for k in range(2)]
+                for t in threads: t.start()
+                for t in threads: t.join()
+                return {"ok": codes}
+            if op == "drop":  # undeclare everything declared so far
+                while held:
+                    held.pop().undeclare()
+                return {"ok": True}
         except StackcauseError as exc:
             return {"error": exc.to_wire()}
         except Exception as exc:
@@ -324,8 +391,22 @@ class Farm:
         self.hosts, self.d = hosts, d
         self.workers: dict[str, subprocess.Popen] = {}
 
+    def start_coordinator(self, config: str = "coordinator.toml") -> None:
+        self.coordinator = self.hosts.stackcause("coord", "serve", "--config", str(self.d / config))
+
+    @contextlib.contextmanager
+    def coordinator_config(self, probe: "Probe", config: str) -> Iterator[None]:
+        """The coordinator restarted with another config for the block, and with the shipped one after it."""
+        for name in (config, "coordinator.toml"):
+            self.hosts.stop(self.coordinator)
+            self.start_coordinator(name)
+            self.wait_workers(probe)
+            if name == config:
+                yield
+
     def start_worker(self, host: str) -> subprocess.Popen:
-        proc = self.hosts.stackcause(host, "worker", "--config", str(self.d / "worker.toml"))
+        # Each machine has its own identity: make-dev-ca.sh --worker NAME wrote its one config file.
+        proc = self.hosts.stackcause(host, "worker", "--config", str(self.d / f"worker-{host}.toml"))
         self.workers[host] = proc
         return proc
 
@@ -348,8 +429,8 @@ def net(tmp_path_factory):
         hosts.build()
         hosts.stackcause("router", "router", "--config", str(d / "router.json5"))
         time.sleep(0.5)
-        hosts.stackcause("coord", "serve", "--config", str(d / "coordinator.toml"))
         farm = Farm(hosts, d)
+        farm.start_coordinator()
         farm.start_worker("w1")
         farm.start_worker("w2")
         probe = Probe(hosts, "client", d / "client.json5")
@@ -452,12 +533,12 @@ def test_a_client_posing_as_a_worker_or_a_worker_posing_as_the_coordinator_is_de
     # A client (client certificate) declares a worker token and job queryables, its own
     # and a wildcard one that would answer every worker's jobs.
     rogue = Probe(hosts, "client", d / "client.json5")
-    rogue.call("pose", tokens=["stackcause/workers/rogue-1/mujoco/64"],
-               queryables=["stackcause/workers/rogue-1/jobs", "stackcause/workers/*/jobs", "stackcause/api/v1/**"])
-    # A worker (worker certificate) tries to serve the API, and to announce tokens that
-    # the ACL lets through but the coordinator's check refuses (a wildcard id, an absurd capacity).
-    bad_worker = Probe(hosts, "w2", d / "worker-probe.json5")
-    bad_worker.call("pose", tokens=["stackcause/workers/*/mujoco/1", "stackcause/workers/greedy-1/mujoco/100000"],
+    rogue.call("pose", tokens=["stackcause/workers/rogue/1-ab/mujoco/64"],
+               queryables=["stackcause/workers/rogue/1-ab/jobs", "stackcause/workers/*/*/jobs", "stackcause/api/v1/**"])
+    # A worker (w2's certificate) tries to serve the API, and to announce tokens that the ACL lets
+    # through under its own name but the coordinator's check refuses (a wildcard incarnation, an absurd capacity).
+    bad_worker = Probe(hosts, "w2", d / "worker-w2-probe.json5")
+    bad_worker.call("pose", tokens=["stackcause/workers/w2/*/mujoco/1", "stackcause/workers/w2/1-ab/mujoco/100000"],
                     queryables=["stackcause/api/v1/**"])
     try:
         time.sleep(0.5)  # time for the declarations to reach the router (and be dropped there)
@@ -472,6 +553,136 @@ def test_a_client_posing_as_a_worker_or_a_worker_posing_as_the_coordinator_is_de
     finally:
         hosts.stop(rogue.proc)
         hosts.stop(bad_worker.proc)
+
+
+def test_a_worker_credential_cannot_pose_as_intercept_or_evict_another_machine(net):
+    hosts, farm, probe = net
+    d = hosts.workdir
+    status = probe.status()
+    [w1] = [w for w in status["workers"] if w["id"].startswith("w1/")]
+    token = f"stackcause/workers/{w1['id']}/mujoco/{w1['capacity']}"
+    # w2's credential: the very token of w1 and a look-alike, w1's job key and every job key, forged replies.
+    attacker = Probe(hosts, "w2", d / "worker-w2-probe.json5")
+    attacker.call("pose", tokens=[token, token[:-1] + "7", f"stackcause/workers/w1/1-ab/mujoco/1"],
+                  queryables=[f"stackcause/workers/{w1['id']}/jobs", "stackcause/workers/*/*/jobs"])
+    try:
+        time.sleep(0.5)
+        attacker.call("drop")  # the eviction attempt: its tokens (had they been accepted) drop
+        time.sleep(0.5)
+        request = {**NOISY5, "samples": 300, "seed": 21}
+        before = {w["id"]: w["rollouts_done"] for w in probe.status()["workers"]}
+        same_answer(probe.query("stability", request), in_process("stability", request))
+        after = probe.status()
+        assert {w["id"] for w in after["workers"]} == set(before)  # w1 is still there, nothing new joined
+        assert all(w["rollouts_done"] > before[w["id"]] for w in after["workers"])
+        assert attacker.call("counts")["ok"] == {}  # the router gave it no job to see
+        assert after["forged_replies"] == status["forged_replies"]
+    finally:
+        hosts.stop(attacker.proc)
+
+
+def test_a_lying_machine_with_its_own_credential_is_outvoted_and_shut_out(net):
+    hosts, farm, probe = net
+    d = hosts.workdir
+    liar = Probe(hosts, "w2", d / "worker-w3-probe.json5")
+    with farm.coordinator_config(probe, "coordinator-check-all.toml"):
+        _catch_a_liar(hosts, probe, liar)
+
+
+def _catch_a_liar(hosts: Hosts, probe: "Probe", liar: "Probe") -> None:
+    try:
+        wid = liar.call("work", name="w3", how="fell")["ok"]
+        farm_wait(probe, lambda s: any(w["id"] == wid for w in s["workers"]))
+        request = {**NOISY5, "samples": 300, "seed": 23}
+        same_answer(probe.query("stability", request), in_process("stability", request))
+        assert liar.call("counts")["ok"].get("jobs", 0) > 0  # it was given jobs, and lied
+        status = probe.status()
+        [record] = [w for w in status["workers"] if w["id"] == wid]
+        assert record["convicted"] and status["banned_names"] == ["w3"]
+        _report(f"liar w3: {liar.call('counts')['ok']['jobs']} jobs answered 'fell', convicted; "
+                f"{status['verification']['plans_rebuilt']} plan(s) rebuilt; answer unchanged")
+    finally:
+        hosts.stop(liar.proc)
+
+
+def test_a_machine_whose_engine_fails_is_quarantined_and_the_answer_holds(net):
+    hosts, farm, probe = net
+    d = hosts.workdir
+    broken = Probe(hosts, "w2", d / "worker-w4-probe.json5")
+    try:
+        wid = broken.call("work", name="w4", how="error")["ok"]
+        farm_wait(probe, lambda s: any(w["id"] == wid for w in s["workers"]))
+        request = {**NOISY5, "samples": 300, "seed": 29}
+        same_answer(probe.query("stability", request), in_process("stability", request))
+        [record] = [w for w in probe.status()["workers"] if w["id"] == wid]
+        assert record["quarantined"] and "simulation_failed" in record["reason"]
+    finally:
+        hosts.stop(broken.proc)
+
+
+def test_the_client_retries_across_a_router_restart_and_gets_the_same_answer(net):
+    hosts, farm, probe = net
+    request = {**NOISY5, "samples": 1000, "seed": 31}
+    expected = in_process("stability", request)
+    before = probe.status()["rollouts_completed"]
+    event, box = probe.send("query", name="stability", request=request)
+    _wait_started(probe, before)
+    [router] = [p for p in hosts.procs if p.args[4:] and "router" in p.args and p.poll() is None]
+    os.killpg(router.pid, signal.SIGKILL)
+    router.wait(10)
+    restarted_at = time.monotonic()
+    hosts.stackcause("router", "router", "--config", str(hosts.workdir / "router.json5"))
+    assert event.wait(180) and "ok" in box, box
+    same_answer(box["ok"], expected)
+    _report(f"router SIGKILLed mid-query and restarted: answer unchanged, "
+            f"{time.monotonic() - restarted_at:.1f} s after the restart")
+    farm.wait_workers(probe)
+
+
+def test_status_and_queries_are_not_held_up_through_the_router_while_a_hostile_mix_is_refused(net):
+    import statistics
+
+    hosts, farm, probe = net
+    request = {**NOISY5, "samples": 25, "seed": 37}
+    expected = in_process("stability", request)
+
+    def measure(rounds: int = 12) -> tuple[float, float]:
+        status_s, query_s = [], []
+        for _ in range(rounds):
+            t = time.monotonic()
+            probe.status()
+            status_s.append(time.monotonic() - t)
+            t = time.monotonic()
+            same_answer(probe.query("stability", request), expected)
+            query_s.append(time.monotonic() - t)
+        return statistics.median(status_s), statistics.median(query_s)
+
+    measure(3)
+    alone = measure()
+    hostile = Probe(hosts, "client", hosts.workdir / "client.json5")
+    try:
+        event, box = hostile.send("flood", seconds=8.0)
+        time.sleep(1.0)
+        during = measure()
+        assert event.wait(120) and "ok" in box, box
+    finally:
+        hosts.stop(hostile.proc)
+    codes = box["ok"]
+    assert "ok" not in codes and sum(codes.values()) >= 20, codes
+    _report(f"hostile mix through the router ({sum(codes.values())} refused: {codes}): status median "
+            f"{alone[0] * 1e3:.0f} ms alone, {during[0] * 1e3:.0f} ms during; a 25-rollout query "
+            f"{alone[1] * 1e3:.0f} ms alone, {during[1] * 1e3:.0f} ms during")
+    assert during[0] - alone[0] < 0.1 and during[1] - alone[1] < 0.1
+
+
+def farm_wait(probe: "Probe", cond, timeout: float = 30.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        status = probe.status()
+        if cond(status):
+            return status
+        assert time.monotonic() < deadline, status
+        time.sleep(0.1)
 
 
 # --- link faults ------------------------------------------------------------------------
@@ -518,7 +729,7 @@ def bandwidth_limit(hosts: Hosts, limited: tuple[str, ...]) -> Iterator[list[str
 
 def _rollouts_by_host(probe: Probe, farm: Farm) -> dict[str, int]:
     done = {w["id"]: w["rollouts_done"] for w in probe.status()["workers"]}
-    return {h: sum(n for i, n in done.items() if f"-{p.pid}-" in i) for h, p in farm.workers.items()}
+    return {h: sum(n for i, n in done.items() if f"/{p.pid}-" in i) for h, p in farm.workers.items()}
 
 
 @pytest.mark.skipif(shutil.which("tc") is None, reason="tc (iproute2) is not installed")

@@ -1,11 +1,14 @@
 """A worker: a pure evaluator of the physics mechanism T, behind Zenoh.
 
-It declares, in this order, a queryable for rollout jobs on
+Its id is ``<name>/<pid>-<zid>``: the machine's name (in deploy/ the name its
+credential is confined to by the router's access control) and the Zenoh session
+it runs on. It declares, in this order, a queryable for rollout jobs on
 ``stackcause/workers/<id>/jobs``, a subscriber for cancellations on
 ``stackcause/workers/<id>/cancel``, and then its liveliness token
 ``stackcause/workers/<id>/<backend>/<capacity>``, so the coordinator never sees
-a worker that cannot take jobs yet. Jobs carry concrete initial states; the
-worker never samples noise.
+a worker that cannot take jobs yet. The coordinator counts a job's reply only
+if it comes from the session the id names. Jobs carry concrete initial states;
+the worker never samples noise.
 
 Each of the ``threads`` executor threads owns its own backend instance (engine
 state is not shared between threads). The id is fresh per process
@@ -23,19 +26,18 @@ import re
 import socket
 import threading
 import time
-import uuid
 from typing import Any
 
 from stackcause import protocol
 from stackcause.backends import create_backend
-from stackcause.errors import BackendError, SimulationFailed, StackcauseError
+from stackcause.errors import BackendError, InvalidInput, SimulationFailed, StackcauseError
 
 log = logging.getLogger("stackcause.worker")
 
 
-def new_worker_id(backend: str) -> str:
-    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:24] or "host"
-    return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+def default_name() -> str:
+    """This machine's host name as a worker name (one plain key chunk)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:48] or "host"
 
 
 class Worker:
@@ -45,14 +47,18 @@ class Worker:
         backend: str,
         threads: int = 1,
         backend_options: dict[str, Any] | None = None,
-        worker_id: str | None = None,
+        name: str | None = None,
     ):
         if threads < 1:
             raise ValueError("threads must be at least 1")
+        name = name or default_name()
+        if not protocol.valid_name(name):
+            raise InvalidInput(f"a worker name is 1..64 of A-Z a-z 0-9 _ . - (one key chunk), got {name!r}", field="name")
         self.session = session
         self.backend_name = backend
         self.threads = threads
-        self.worker_id = worker_id or new_worker_id(backend)
+        self.name = name
+        self.worker_id = protocol.worker_id_for(name, os.getpid(), str(session.zid()))
         # Fail at start-up, not on the first job, if the backend cannot run here.
         self._backends = [create_backend(backend, **(backend_options or {})) for _ in range(threads)]
         self._jobs: queue.Queue[Any] = queue.Queue()
