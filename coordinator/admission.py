@@ -74,7 +74,8 @@ def estimate_cost(kind: str, request: Any) -> QueryCost:
     """The cost bounds of a validated request of query ``kind``."""
     if kind == "stability":
         n = request.tower.n_blocks
-        return _cost([(request.samples, n)], request.settings, request.samples * (n + 16), "samples")
+        samples = 1 if request.sensor_noise.is_zero else request.samples  # without noise one rollout is the answer
+        return _cost([(samples, n)], request.settings, samples * (n + 16), "samples")
     if kind == "placement":
         return _placement_cost(request)
     if kind == "explain":

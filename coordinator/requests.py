@@ -33,7 +33,7 @@ class Limits:
     max_explain_samples: int = 20_000
     # Per-query cost caps (coordinator/admission.py): upper bounds estimated before anything runs.
     max_query_rollouts: int = 250_000
-    max_query_body_seconds: float = 2_000_000.0  # 20 000 samples of a 32-block tower at the 2.1 s default horizon fit
+    max_query_body_seconds: float = 2_000_000.0  # 20 000 samples of a 32-block tower at the default 2.1 s fit
     max_query_memory_mb: float = 512.0
 
     def __post_init__(self) -> None:

@@ -302,13 +302,14 @@ PROBE = textwrap.dedent('''
             if op == "flood":  # issue 13's hostile mix, from 2 threads, for a while; returns the reply codes
                 import msgpack
                 block = lambda k: {"name": f"b{k}", "size": [0.05] * 3, "mass": 0.1, "position": [0, 0, 0.025 + 0.05 * k]}
+                noise = {"sigma_x_m": 0.002, "sigma_y_m": 0.002}
                 mix = [("stability", msgpack.packb({"tower": {"blocks": [block(k) for k in range(64)]}, "samples": 20000})),
                        ("placement", msgpack.packb({"tower": {"blocks": [block(k) for k in range(5)]},
                                                     "block": {"size": [0.05] * 3, "mass": 0.1}, "grid": 25,
                                                     "yaws": [0.1 * k for k in range(16)], "samples_per_candidate": 1000,
-                                                    "exhaustive": True})),
+                                                    "exhaustive": True, "sensor_noise": noise, "actuation_noise": noise})),
                        ("stability", msgpack.packb({"tower": {"blocks": [block(k) for k in range(10)]}, "samples": 20000,
-                                                    "settings": {"horizon_s": 20.0}})),
+                                                    "settings": {"horizon_s": 20.0}, "sensor_noise": noise})),
                        ("stability", b"\\xc1" * 300_000)]
                 codes, stop_at = {}, time.monotonic() + msg["seconds"]
                 def flood(k):
@@ -317,7 +318,10 @@ PROBE = textwrap.dedent('''
                         name, payload = mix[i % len(mix)]
                         i += 1
                         for r in client.session.get(f"stackcause/api/v1/{name}", payload=payload, timeout=30):
-                            code = "ok" if r.ok is not None else msgpack.unpackb(r.err.payload.to_bytes()).get("code")
+                            try:
+                                code = "ok" if r.ok is not None else msgpack.unpackb(r.err.payload.to_bytes()).get("code")
+                            except Exception:  # not the coordinator's: Zenoh's own "Timeout"
+                                code = r.err.payload.to_bytes().decode("utf-8", "replace")[:40]
                             with lock:
                                 codes[code] = codes.get(code, 0) + 1
                 threads = [threading.Thread(target=flood, args=(k,)) for k in range(2)]

@@ -331,9 +331,11 @@ HOSTILE = textwrap.dedent('''
     def block(k):
         return {"name": f"b{k}", "size": [0.05, 0.05, 0.05], "mass": 0.1, "position": [0, 0, 0.025 + 0.05 * k]}
     tall = {"tower": {"blocks": [block(k) for k in range(64)]}, "samples": 20000}
+    noise = {"sigma_x_m": 0.002, "sigma_y_m": 0.002}
     placement = {"tower": {"blocks": [block(k) for k in range(5)]}, "block": {"size": [0.05, 0.05, 0.05], "mass": 0.1},
-                 "grid": 25, "yaws": [0.1 * k for k in range(16)], "samples_per_candidate": 1000, "exhaustive": True}
-    slow = {"tower": {"blocks": [block(k) for k in range(10)]}, "samples": 20000,
+                 "grid": 25, "yaws": [0.1 * k for k in range(16)], "samples_per_candidate": 1000, "exhaustive": True,
+                 "sensor_noise": noise, "actuation_noise": noise}
+    slow = {"tower": {"blocks": [block(k) for k in range(10)]}, "samples": 20000, "sensor_noise": noise,
             "settings": {"horizon_s": 20.0, "rest_checks": 1000}}
     big_json = json.dumps({"tower": {"blocks": [[0.5, 1.5, 2.5]] * 4900}}).encode()  # just under the item count
     mix = [("stability", msgpack.packb(tall), None), ("placement", msgpack.packb(placement), None),
@@ -358,7 +360,10 @@ HOSTILE = textwrap.dedent('''
                             ok[0] += 1
                         else:
                             body = r.err.payload.to_bytes()
-                            code = (json.loads(body) if encoding is not None else msgpack.unpackb(body)).get("code")
+                            try:
+                                code = (json.loads(body) if encoding is not None else msgpack.unpackb(body)).get("code")
+                            except Exception:  # not the coordinator's: Zenoh's own "Timeout"
+                                code = body.decode("utf-8", "replace")[:40]
                             codes[code] = codes.get(code, 0) + 1
     threads = [threading.Thread(target=flood, args=(k,)) for k in range(6)]
     for t in threads: t.start()
@@ -415,13 +420,15 @@ def test_status_and_other_clients_are_not_held_up_while_a_hostile_mix_is_refused
 def test_a_query_over_the_cost_cap_is_refused_with_its_estimate(served):
     farm = served()
     tower = aligned(5).to_dict()
+    noise = {"sigma_x_m": 0.002, "sigma_y_m": 0.002}
     huge = {"tower": tower, "block": {"size": [0.05, 0.05, 0.05], "mass": 0.1}, "grid": 25,
-            "yaws": [0.1 * k for k in range(16)], "samples_per_candidate": 1000, "exhaustive": True}
+            "yaws": [0.1 * k for k in range(16)], "samples_per_candidate": 1000, "exhaustive": True,
+            "sensor_noise": noise, "actuation_noise": noise}
     with pytest.raises(LimitExceeded) as info:
         farm.client.query("placement", huge)
     assert info.value.field == "grid" and info.value.details["limit_name"] == "max_query_rollouts"
     assert info.value.details["estimate"]["rollouts"] > 10_000_000
-    slow = {"tower": aligned(10).to_dict(), "samples": 20000, "settings": {"horizon_s": 20.0}}
+    slow = {"tower": aligned(10).to_dict(), "samples": 20000, "settings": {"horizon_s": 20.0}, "sensor_noise": noise}
     with pytest.raises(LimitExceeded) as info:
         farm.client.query("stability", slow)
     assert info.value.field == "samples" and info.value.details["limit_name"] == "max_query_body_seconds"
