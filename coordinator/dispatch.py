@@ -564,7 +564,7 @@ class Dispatcher:
             self._finish(state, out, ev.error)
             return
         state.plan_ready = True
-        if ev.progress is not None:
+        if ev.progress is not None and ev.progress[0] > 0:  # from the first results on: before them there is none
             out.append(Progress(state.query_id, int(ev.progress[0]), int(ev.progress[1])))
         for step in ev.steps:
             self._apply(state, step, ev.now, out)

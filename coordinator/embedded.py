@@ -61,13 +61,17 @@ class EmbeddedFarm:
         start_timeout_s: float = 60.0,
         worker_args: Sequence[str] = (),
         quiet: bool = True,
+        loopback_tcp: bool = False,
     ):
+        """``loopback_tcp``: listen on a free ``tcp/127.0.0.1`` port instead of the private unix socket, for tools
+        that speak TCP only (every local user can then reach the farm)."""
         self.n_workers = default_worker_count() if workers is None else workers
         self.backend = backend
         self.config = config or CoordinatorConfig(dispatch=DispatchConfig(verify_fraction=0.0))
         self.start_timeout_s = start_timeout_s
         self.worker_args = tuple(worker_args)
         self.quiet = quiet
+        self.loopback_tcp = loopback_tcp
         self.directory: str | None = None
         self.endpoint = ""  # set on entering: a unix socket in a fresh private directory
         self.session: Any = None
@@ -82,10 +86,10 @@ class EmbeddedFarm:
 
         require_backend(self.backend)  # unknown name or missing engine: say so now, not after a timeout
         try:
-            if os.name == "posix":
+            if os.name == "posix" and not self.loopback_tcp:
                 self.directory = tempfile.mkdtemp(prefix="stackcause-farm-")
                 self.endpoint = private_unix_endpoint(self.directory)
-            else:  # pragma: no cover - no unix sockets
+            else:  # asked for, or no unix sockets
                 self.endpoint = free_tcp_endpoint()
             self.session = zenoh.open(make_config(mode="peer", listen=[self.endpoint]))
             self.service = CoordinatorService(self.session, self.config).start()

@@ -937,6 +937,9 @@ def cmd_ros(args: argparse.Namespace) -> int:
     """The ROS shell on its own: a Zenoh client of the router the robots and the coordinator share."""
     _catch_stop_signals()
     import zenoh
+
+    from .zenoh_config import make_config
+
     config = _ros_config(args)
     with zenoh.open(make_config(mode="client", connect=args.connect, config_file=args.zenoh_config)) as session:
         shell = _start_ros_shell(session, config)
@@ -955,11 +958,12 @@ def router_config(config_file: Path | None, listen: list[str]) -> tuple[Any, dic
 
     Returns the config, the access control (None if off), the endpoints and a line saying where it listens."""
     from . import acl
-    from .zenoh_config import make_config
+    from .zenoh_config import check_files, make_config
 
     if not listen and config_file is None:
         listen = [DEFAULT_ROUTER_LISTEN]
     conf = make_config(mode="router", listen=listen, config_file=config_file)
+    check_files(conf, config_file)  # a missing certificate or password file is named, with the file that names it
     endpoints = listen or json.loads(conf.get_json("listen/endpoints"))
     access = json.loads(conf.get_json("access_control")) if config_file is not None else None
     if access is not None and access.get("enabled"):

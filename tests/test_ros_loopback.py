@@ -92,7 +92,7 @@ def messages_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def farm():
-    with EmbeddedFarm(workers=1, backend="mujoco") as f:
+    with EmbeddedFarm(workers=1, backend="mujoco", loopback_tcp=True) as f:  # the ROS 2 SDK speaks TCP only
         yield f
 
 
