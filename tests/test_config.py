@@ -81,9 +81,11 @@ def test_every_shipped_config_bounds_the_message_size(repo_root):
 def test_the_router_gives_every_worker_machine_and_named_client_rules_of_its_own(repo_root, tmp_path):
     from stackcause.cli import router_config
 
-    text = (repo_root / "deploy/router.json5").read_text().replace("/etc/stackcause/passwords.txt",
-                                                                    str(tmp_path / "passwords.txt"))
+    text = (repo_root / "deploy/router.json5").read_text().replace("/etc/stackcause", str(tmp_path))
     (tmp_path / "router.json5").write_text(text)
+    (tmp_path / "certs").mkdir()
+    for name in ("ca.pem", "router.pem", "router.key"):  # only their presence is checked here
+        (tmp_path / "certs" / name).write_text("")
     (tmp_path / "passwords.txt").write_text("coordinator:x\nclient:y\nworker-gpu-3:z\nworker-w1:a\nclient-robot1:b\n")
     conf, access, endpoints, where = router_config(tmp_path / "router.json5", [])
     assert endpoints == ["tls/0.0.0.0:7447"] and "WARNING" not in where
