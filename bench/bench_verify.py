@@ -11,7 +11,7 @@
    answers every job "fell". Queries of 8 jobs run one after another until the liar
    is convicted; per fraction: how many of its lies were accepted unchecked before
    that (the answers they went into are wrong), over ``--queries`` independent
-   trials (a fresh verification key each), against the geometric expectation
+   trials (a fresh verification key each, drawn from ``--seed``), against the geometric expectation
    (1 - f) / f for a worker that lies on every job it runs first.
 """
 
@@ -113,10 +113,10 @@ def lies_before_conviction(fraction: float, key: int, max_queries: int = 2000) -
     return accepted_lies, max_queries
 
 
-def what_it_buys(trials: int) -> list[dict]:
+def what_it_buys(trials: int, seed: int) -> list[dict]:
     rows = []
     for fraction in (0.01, 0.05, 0.25):
-        results = [lies_before_conviction(fraction, key) for key in range(1, trials + 1)]
+        results = [lies_before_conviction(fraction, seed * 10_000 + key) for key in range(1, trials + 1)]
         lies = np.array([r[0] for r in results])
         rows.append({"fraction": fraction, "trials": trials, "mean_unchecked_lies": float(lies.mean()),
                      "median_unchecked_lies": float(np.median(lies)), "expected_geometric": (1 - fraction) / fraction,
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"verify_fraction {row['fraction']:<5}: {row['median_s']:.2f} s median, "
                   f"{row['rollouts_per_query']:.0f} rollouts run per {args.samples}-sample query, "
                   f"answer identical: {row['identical_answer']}", flush=True)
-    out["buys"] = what_it_buys(args.queries)
+    out["buys"] = what_it_buys(args.queries, args.seed)
     for row in out["buys"]:
         print(f"verify_fraction {row['fraction']:<5}: a liar on every job had {row['mean_unchecked_lies']:.1f} "
               f"unchecked lies accepted on average (median {row['median_unchecked_lies']:.0f}; geometric "
