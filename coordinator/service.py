@@ -58,6 +58,7 @@ log = logging.getLogger("stackcause.coordinator")
 MAX_CLIENT_ID = 64
 MAX_CANCEL_BYTES = 4096
 MAX_ERROR_REPLY_BYTES = 64 * 1024
+MAX_CACHED_ANSWER = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,7 @@ class CoordinatorConfig:
     progress_interval_s: float = 0.5
     intake_threads: int = 2
     intake_queue_per_client: int = 16  # requests of one client waiting to be validated; beyond: busy
-    answer_cache: int = 256  # finished answers kept for clients that retry (same client and id)
+    answer_cache: int = 64  # finished answers kept for clients that retry (same client and id), each up to 1 MiB
     answer_cache_s: float = 300.0
 
     def __post_init__(self) -> None:
@@ -531,7 +532,7 @@ class CoordinatorService:
                 answer = dict(ins.answer)
                 answer["query_id"] = ins.query_id
                 answer["elapsed_s"] = time.monotonic() - open_query.started
-                if open_query.client_id is not None:
+                if open_query.client_id is not None and len(protocol.encode_message(answer)) <= MAX_CACHED_ANSWER:
                     self._answers[(open_query.client, open_query.client_id)] = (time.monotonic(), open_query.digest,
                                                                                 answer)
                     while len(self._answers) > self.config.answer_cache:

@@ -7,9 +7,10 @@ Two conversations cross Zenoh:
   encoding of the request says ``application/json`` (the reply then comes back
   as JSON too). Errors are Zenoh error replies with the body
   ``{"code", "message", "field", ...}``.
-- rollout jobs (coordinator <-> workers) on ``stackcause/workers/<id>/jobs``:
-  always MessagePack, with pose and outcome arrays as packed little-endian
-  binaries, one message per batch of rollouts.
+- rollout jobs (coordinator <-> workers) on ``stackcause/workers/<id>/jobs``,
+  where ``<id>`` is ``<name>/<pid>-<zid>``: always MessagePack, with pose and
+  outcome arrays as packed little-endian binaries, one message per batch of
+  rollouts. Every size is checked before a message is decoded.
 
 Key expressions are defined here too, so every role agrees on them.
 """
