@@ -66,12 +66,17 @@ class ServedFarm:
         self.config = tmp / "coordinator.toml"
         self.config.write_text("\n".join(lines) + "\n")
         self.procs: list[subprocess.Popen] = []
-        self.serve = self._start("serve", "--config", str(self.config))
-        self.workers = [self._start("worker", "--backend", "mujoco", "--connect", self.endpoint, "--name", f"w{k + 1}")
-                        for k in range(workers)]
-        self.wait_listening()
-        self.client = Client(self.endpoint, timeout_s=120)
-        self.wait(lambda s: len(s["workers"]) == workers, 60)
+        self.client: Client | None = None
+        try:
+            self.serve = self._start("serve", "--config", str(self.config))
+            self.workers = [self._start("worker", "--backend", "mujoco", "--connect", self.endpoint,
+                                        "--name", f"w{k + 1}") for k in range(workers)]
+            self.wait_listening()
+            self.client = Client(self.endpoint, timeout_s=120)
+            self.wait(lambda s: len(s["workers"]) == workers, 60)
+        except BaseException:
+            self.close()  # no process outlives a farm that failed to start
+            raise
 
     def wait_listening(self, timeout: float = 60.0) -> None:
         import socket
@@ -116,7 +121,8 @@ class ServedFarm:
         return "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(self.tmp.glob("*.log")))
 
     def close(self) -> None:
-        self.client.close()
+        if self.client is not None:
+            self.client.close()
         for proc in self.procs:
             if proc.poll() is None:
                 try:
