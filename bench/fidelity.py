@@ -289,6 +289,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"{name} on columns with every interface opened by a gap: wrong / towers clear of 1%: "
               + ", ".join(f"{k}: {v[0]}/{v[1]}" for k, v in by_gap.items()))
         results["configs"][name]["gapped_columns"] = by_gap
+    # certification (coordinator/certify.py): what the oracle settles without a rollout, against each engine
+    from stackcause.coordinator.certify import CERTIFY_BOUND, certify
+    from stackcause.coordinator.plans import RolloutJob
+
+    settled = [int(certify(RolloutJob(0, r.tower.scene, r.tower.poses[None], SimSettings()))[0][0]) for r in rows]
+    n_cert = sum(v >= 0 for v in settled)
+    print(f"\ncertified (tree, |margin| beyond {CERTIFY_BOUND:.0%} of the width): {n_cert} of {len(rows)} towers")
+    results["certified"] = n_cert
+    for name in chosen:
+        wrong = sum(1 for v, f in zip(settled, verdicts[name]) if v >= 0 and (v == 0) != f)
+        print(f"  {name}: {wrong} certified verdicts differ from the engine's")
+        results["configs"][name]["certified_disagreements"] = wrong
     # each default against its converged reference
     for e in engines:
         ref = f"{e}-reference"

@@ -70,6 +70,7 @@ from .plans import RolloutJob, Step
 IDENTITY_MODES = ("declared", "credential")
 TRANSIENT_FAILURES = frozenset({"no_reply", "send_failed"})
 MAX_FAULT_QUARANTINE_S = 86_400.0
+ORACLE = "(certified)"  # whose result a job settled without a rollout is (never a worker: ids are name/pid-zid)
 
 
 @dataclass(frozen=True)
@@ -584,6 +585,14 @@ class Dispatcher:
             else:
                 js.queued = True
                 state.queue.append(job_id)
+        for job, outcomes in step.settled:  # certified: known without a rollout, fed back in turn
+            job_id = f"{state.query_id}.{state.generation}.{job.key}"
+            js = JobState(job_id, job, state.generation)
+            js.results[ORACLE] = outcomes
+            js.accepted_from = ORACLE
+            js.settled = True
+            state.jobs[job_id] = js
+            state.feed.append(job_id)
         for key in step.cancel:
             js = state.jobs.get(f"{state.query_id}.{state.generation}.{key}")
             if js is not None and js.accepted_from is None:

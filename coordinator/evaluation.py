@@ -591,6 +591,7 @@ def run_episode(cfg: EvalConfig, model: Model, world: World, strategy: str, epis
             "ci": [float(v) for v in answer["ci"]],
             "cleared": len(answer["cleared"]) if strategy in GRID_STRATEGIES else None,
             "rollouts": int(answer.get("rollouts_simulated", answer["rollouts"])),  # simulated by the model
+            "rollouts_certified": int(answer.get("rollouts_certified", 0)),  # settled by the oracle instead
             "decision_s": decision_s,
             "model_backend": answer.get("backend"),
             "given_standing": answer.get("given_standing"),

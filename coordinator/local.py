@@ -20,7 +20,8 @@ def run_plan(plan: QueryPlan, backend: PhysicsBackend) -> dict[str, Any]:
     cancelled: set[int] = set()
 
     def take(step: Step) -> dict[str, Any] | None:
-        queue.extend(step.jobs)
+        queue.extend((job, None) for job in step.jobs)
+        queue.extend(step.settled)
         cancelled.update(step.cancel)
         return step.answer
 
@@ -28,10 +29,11 @@ def run_plan(plan: QueryPlan, backend: PhysicsBackend) -> dict[str, Any]:
     while answer is None:
         if not queue:
             raise RuntimeError(f"{plan.kind} plan stalled with no jobs and no answer")
-        job = queue.popleft()
+        job, known = queue.popleft()
         if job.key in cancelled:
             continue
-        answer = take(plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings)))
+        outcomes = known if known is not None else backend.simulate(job.scene, job.poses, job.settings)
+        answer = take(plan.on_result(job, outcomes))
     answer = dict(answer)
     answer.setdefault("backend", backend.name)
     return answer

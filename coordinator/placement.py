@@ -68,6 +68,7 @@ from .requests import (
     MAX_SEED,
     Limits,
     backend_field,
+    bool_field,
     check_fields,
     float_field,
     int_field,
@@ -108,6 +109,7 @@ class PlacementRequest:
     candidates: tuple[tuple[float, float], ...] | None = None  # explicit (u, v) in the support frame, instead of the grid
     given_standing: bool = True  # condition the belief on the observed tower standing (coordinator/evidence.py)
     observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
+    physics_only: bool = False  # simulate every outcome, certify none (coordinator/certify.py)
 
     @property
     def deterministic(self) -> bool:
@@ -120,7 +122,7 @@ MAX_CANDIDATES = 256
 PLACEMENT_FIELDS = {
     "v", "tower", "block", "support", "grid", "candidates", "yaws", "threshold", "samples_per_candidate", "strategy",
     "exhaustive", "impute", "alpha", "seed", "sensor_noise", "actuation_noise", "backend", "settings", "given_standing",
-    "conditioning",
+    "conditioning", "physics_only",
 }
 
 
@@ -175,6 +177,7 @@ def parse_placement(data: Any, limits: Limits) -> PlacementRequest:
     request = PlacementRequest(
         tower=tower,
         observation=observation,
+        physics_only=bool_field(data, "physics_only", False),
         block=block,
         support=support,
         grid=int_field(data, "grid", DEFAULT_GRID, 1, limits.max_grid, limit_name="max_grid"),
@@ -912,14 +915,16 @@ def format_placement(answer: dict[str, Any]) -> str:
     mode = "adaptive" if answer["adaptive"] else "exhaustive"
     lines.append(
         f"  {len(answer['cleared'])}/{n_cand} candidates cleared {answer['threshold']:g} ({answer['strategy']}); "
-        f"{answer.get('rollouts_simulated', answer['rollouts'])} rollouts simulated ({mode}; exhaustive {answer['rollouts_exhaustive']}), "
+        f"{answer.get('rollouts_simulated', answer['rollouts'])} rollouts simulated"
+        + (f", {answer['rollouts_certified']} certified" if answer.get("rollouts_certified") else "")
+        + f" ({mode}; exhaustive {answer['rollouts_exhaustive']}), "
         f"{answer.get('backend', '?')}, seed {answer['seed']}, {answer.get('elapsed_s', 0):.2f} s"
     )
     if answer.get("impute") == "convex" and "outcomes" in answer:
         o = answer["outcomes"]
         lines.append(
-            f"  convex imputation: {answer['rollouts_simulated']} rollouts simulated; of the {o['simulated'] + o['imputed']} "
-            f"grid outcomes the estimates use, {o['simulated']} simulated and {o['imputed']} imputed "
+            f"  convex imputation: of the {o['simulated'] + o['imputed']} "
+            f"grid outcomes the estimates use, {o['simulated']} came from rollouts and {o['imputed']} were imputed "
             f"({answer['imputation_conflicts']} convexity conflicts among the simulated)"
         )
     return "\n".join(lines)

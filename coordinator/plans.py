@@ -44,6 +44,9 @@ class Step:
     jobs: list[RolloutJob] = field(default_factory=list)
     cancel: list[int] = field(default_factory=list)
     answer: dict[str, Any] | None = None
+    # jobs whose outcomes are known without a rollout (certified, coordinator/certify.py): the runner
+    # feeds them back to the plan like results, in turn with the rest (so one step's work stays bounded)
+    settled: list[tuple[RolloutJob, RolloutOutcomes]] = field(default_factory=list)
 
 
 class QueryPlan(Protocol):
@@ -144,5 +147,11 @@ class StabilityPlan:
             "blocks": [
                 {"name": b.name, "p_fell": float(self._block_fell[:, i].mean())} for i, b in enumerate(req.tower.blocks)
             ],
-            "mean_sim_time_s": float(self._sim_time.mean()),
+            "mean_sim_time_s": _mean_simulated(self._sim_time),
         }
+
+
+def _mean_simulated(sim_time: np.ndarray) -> float:
+    """Mean simulated time over the rollouts that were simulated (certified ones carry NaN; 0 if none)."""
+    simulated = sim_time[~np.isnan(sim_time)]
+    return float(simulated.mean()) if simulated.size else 0.0

@@ -12,6 +12,7 @@ from typing import Any, Callable
 from stackcause.conditioning import ConditionedTower
 from stackcause.physics import RolloutOutcomes
 
+from .certify import CertifyingPlan
 from .plans import QueryPlan, RolloutJob, StabilityPlan, Step
 from .requests import Limits, parse_stability
 
@@ -54,20 +55,28 @@ def _parse_explain(request: Any, limits: Limits) -> Any:
     return parse_explain(request, limits)
 
 
+def _certified(plan: QueryPlan, physics_only: bool) -> QueryPlan:
+    """Outcomes the oracle settles are certified, not simulated, unless the request asks for physics only."""
+    return plan if physics_only else CertifyingPlan(plan)
+
+
 def _build_stability(parsed: Any, job_rollouts: int) -> QueryPlan:
-    return ReportsConditioning(StabilityPlan(parsed, job_rollouts=job_rollouts), parsed.observation)
+    plan = _certified(StabilityPlan(parsed, job_rollouts=job_rollouts), parsed.physics_only)
+    return ReportsConditioning(plan, parsed.observation)
 
 
 def _build_placement(parsed: Any, job_rollouts: int) -> QueryPlan:
     from .placement import make_placement_plan
 
-    return ReportsConditioning(make_placement_plan(parsed, job_rollouts=job_rollouts), parsed.observation)
+    plan = _certified(make_placement_plan(parsed, job_rollouts=job_rollouts), parsed.physics_only)
+    return ReportsConditioning(plan, parsed.observation)
 
 
 def _build_explain(parsed: Any, job_rollouts: int) -> QueryPlan:
     from .explain import ExplainPlan
 
-    return ReportsConditioning(ExplainPlan(parsed, job_rollouts=job_rollouts), parsed.episode.observation)
+    plan = _certified(ExplainPlan(parsed, job_rollouts=job_rollouts), getattr(parsed, "physics_only", False))
+    return ReportsConditioning(plan, parsed.episode.observation)
 
 
 PARSERS: dict[str, Callable[[Any, Limits], Any]] = {

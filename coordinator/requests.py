@@ -53,6 +53,14 @@ class StabilityRequest:
     backend: str | None = None
     settings: SimSettings = field(default_factory=SimSettings)
     observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
+    physics_only: bool = False  # simulate every outcome, certify none (coordinator/certify.py)
+
+
+def bool_field(data: dict[str, Any], name: str, default: bool) -> bool:
+    value = data.get(name, default)
+    if not isinstance(value, bool):
+        raise InvalidInput(f"must be a boolean, got {type(value).__name__}", field=name)
+    return value
 
 
 def check_fields(data: Any, allowed: set[str], required: set[str], where: str = "") -> dict[str, Any]:
@@ -143,7 +151,8 @@ def settings_field(data: dict[str, Any]) -> SimSettings:
 
 def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
     data = check_fields(
-        data, {"v", "tower", "conditioning", "samples", "seed", "sensor_noise", "backend", "settings"}, {"tower"}
+        data, {"v", "tower", "conditioning", "samples", "seed", "sensor_noise", "backend", "settings", "physics_only"},
+        {"tower"},
     )
     observation = observation_field(data, limits)
     return StabilityRequest(
@@ -154,4 +163,5 @@ def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
         sensor_noise=SensorNoise.from_dict(data.get("sensor_noise"), "sensor_noise"),
         backend=backend_field(data),
         settings=settings_field(data),
+        physics_only=bool_field(data, "physics_only", False),
     )

@@ -74,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="RADIANS")
     _perception_arguments(p, required=False)
     _farm_arguments(p)
+    _physics_only_argument(p)
     p.add_argument("--json", action="store_true", help="one JSON object per tower per line")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
                    help="draw each tower coloured by its blocks' fall probability (FILE-<n>.png for several)")
@@ -118,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strategy", choices=("centroid", "argmax"), default=defaults.STRATEGY)
     p.add_argument("--seed", type=int, default=defaults.SEED)
     p.add_argument("--exhaustive", action="store_true", help="sample every candidate to the cap (no adaptive stopping)")
+    _physics_only_argument(p)
     p.add_argument("--impute", choices=("convex", "none"), default=None,
                    help="adaptive mode: infer outcomes from per-sample convexity of the stable set (convex, the "
                         "default) or simulate every outcome used (none)")
@@ -417,6 +419,11 @@ def _emit(answer: dict[str, Any], as_json: bool, text: str, draw: Callable[[], P
         from .conditioning import format_conditioning
 
         print(format_conditioning(answer["conditioning"]), flush=True)
+    cert = answer.get("certification")
+    if cert and cert.get("certified"):
+        print(f"  outcomes: {cert['simulated']} simulated, {cert['certified']} certified by the static-equilibrium "
+              f"oracle (margin beyond {cert['bound']:.0%} of the width either way; --physics-only simulates all)",
+              flush=True)
     if draw is not None:
         print(f"  picture: {draw()}", flush=True)
 
@@ -436,6 +443,12 @@ def pictures_available() -> bool:
     return importlib.util.find_spec("matplotlib") is not None
 
 
+def _physics_only_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--physics-only", action="store_true",
+                   help="simulate every outcome (default: outcomes the static-equilibrium oracle settles clear of "
+                        "the limit are certified without a rollout; docs/benchmarks.md)")
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     _require_pictures(args)
     towers = [(path, *_observed(path, args)) for path in args.towers]  # fail fast on a bad file or image
@@ -453,6 +466,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                     sensor_sigma_yaw_rad=sigma_yaw,
                     backend=args.backend,
                     progress=bar,
+                    **({"physics_only": True} if args.physics_only else {}),
                 )
             answer = {"tower": str(path), **answer}
             if seen is not None:
@@ -526,6 +540,8 @@ def cmd_place(args: argparse.Namespace) -> int:
         options["impute"] = args.impute
     if not args.given_standing:
         options["given_standing"] = False
+    if args.physics_only:
+        options["physics_only"] = True
     with _client(args) as client:
         with _progress(str(args.tower)) as bar:
             answer = client.placement(

@@ -114,10 +114,12 @@ class Client:
         backend: str | None = None,
         settings: dict[str, Any] | None = None,
         progress: ProgressCallback | None = None,
+        **options: Any,
     ) -> dict[str, Any]:
         """P(tower stands | observation, do(A = NULL)) with a 95% interval.
 
-        Without sensor noise the answer is ``deterministic``: one rollout of the observed tower, ``ci`` [p, p]."""
+        Without sensor noise the answer is ``deterministic``: one rollout of the observed tower, ``ci`` [p, p].
+        ``options`` are the other request fields (``physics_only``, ``conditioning``)."""
         request: dict[str, Any] = {
             "tower": _tower_dict(tower),
             "samples": samples,
@@ -128,6 +130,7 @@ class Client:
             request["backend"] = backend
         if settings:
             request["settings"] = settings
+        request.update(options)
         return self.query("stability", request, progress=progress)
 
     def explain(

@@ -408,3 +408,105 @@ __all__ = [
     "ContactPatch", "Equilibrium", "balances", "equilibrium", "find_patches", "footprint_widths", "is_tree",
     "lp_margin", "margin_exceeds", "offset_polygon", "static_margin", "stands_statically", "supports", "tree_margins",
 ]
+
+
+# -- many towers at once: the closed form over a batch of sampled states ---------------------------
+
+
+@dataclass(frozen=True)
+class BatchMargins:
+    """The closed-form verdict on a batch of states of one scene (:func:`tree_margins_batch`).
+
+    ``tree[r]``: state r is a column or a tree (every block on one face of one support, nothing
+    touching sideways), so the closed form applies; ``relative[r]``: its smallest interface margin as a
+    fraction of that interface's narrower footprint width (NaN where not a tree); ``margin_m[r]``: that
+    interface's margin in metres; ``failing[r, i]``: block i is carried by the highest interface whose
+    margin is negative (what the centre-of-mass rule says falls first)."""
+
+    tree: np.ndarray
+    relative: np.ndarray
+    margin_m: np.ndarray
+    failing: np.ndarray
+
+
+def _rect_distance(p: np.ndarray, centre: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Signed distance (mitre: to the nearest edge line, positive inside) of points p (..., 2) to the
+    rectangles with centres (..., 2) and half-axes (..., 2, 2)."""
+    d = p - centre
+    out = None
+    for k in range(2):
+        a = axes[..., k, :]
+        half = np.linalg.norm(a, axis=-1)
+        u = a / np.where(half > 0, half, 1.0)[..., None]
+        s = half - np.abs(np.sum(d * u, axis=-1))
+        out = s if out is None else np.minimum(out, s)
+    return out
+
+
+def tree_margins_batch(sizes: np.ndarray, masses: np.ndarray, poses: np.ndarray,
+                       gap_m: float = CONTACT_GAP_M) -> BatchMargins:
+    """The centre-of-mass rule on R states ``poses`` (R, n, 7) of one scene at once (numpy only).
+
+    Supports are found per state, from the poses (faces within ``gap_m``, footprints overlapping), so a
+    state in which sensor noise moved a block off its support, or onto two, is judged by its own
+    structure or not at all. The contact region of an interface is the intersection of two rectangles
+    and the signed (mitre) distance to an intersection of convex polygons is the smaller of the two
+    distances, so no polygon is clipped: the result equals :func:`equilibrium` on every tree that stands.
+    On one that falls the figure is how far outside its support region the load's centre of mass lies
+    (over every edge line of the two rectangles: between the mitre and the Euclidean distance, at least
+    as far out as :func:`equilibrium` says)."""
+    poses = np.asarray(poses, dtype=float)
+    sizes = np.asarray(sizes, dtype=float)
+    masses = np.asarray(masses, dtype=float)
+    r, n = poses.shape[:2]
+    q = poses[..., 3:7]
+    flat = geometry.tilt_from_vertical_rad(q) <= np.radians(FLAT_LIMIT_DEG)  # (R, n)
+    hz = geometry.half_height(sizes[None], q)
+    axes = geometry.footprint_axes(sizes[None], q)  # (R, n, 2, 2)
+    xy = poses[..., :2]
+    bottom, top = poses[..., 2] - hz, poses[..., 2] + hz
+    # on[r, i, j]: block i rests on block j; table[r, i]: on the table
+    on = np.zeros((r, n, n), dtype=bool)
+    side = np.zeros(r, dtype=bool)
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            depth = geometry.footprint_overlap_depth(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
+            on[:, i, j] = (np.abs(bottom[:, i] - top[:, j]) <= gap_m) & (depth > geometry.OVERLAP_EPS_M)
+            if j > i:
+                shared = np.minimum(top[:, i], top[:, j]) - np.maximum(bottom[:, i], bottom[:, j])
+                side |= (shared > gap_m) & (depth > -gap_m)  # touching or overlapping side by side
+    table = np.abs(bottom) <= gap_m
+    supports = on.sum(axis=2) + table
+    tree = flat.all(axis=1) & (supports == 1).all(axis=1) & ~side
+    # carried[r, i, k]: block k is carried by block i (k == i included), through the support chain
+    carried = np.broadcast_to(np.eye(n, dtype=bool), (r, n, n)).copy()
+    above = np.swapaxes(on, 1, 2)  # above[r, j, i]: i rests on j
+    for _ in range(n):
+        grown = carried | (np.matmul(carried.astype(np.int8), above.astype(np.int8)) > 0)
+        if np.array_equal(grown, carried):
+            break
+        carried = grown
+    weight = carried * masses[None, None, :]
+    com = np.einsum("rik,rkd->rid", weight, xy) / weight.sum(axis=2)[..., None]  # (R, n, 2)
+    own = _rect_distance(com, xy, axes)  # within the block's own footprint
+    support_of = np.argmax(on, axis=2)  # (R, n), meaningful where the block rests on a block
+    idx = np.arange(r)[:, None]
+    s_xy = xy[idx, support_of]
+    s_axes = axes[idx, support_of]
+    under = _rect_distance(com, s_xy, s_axes)
+    on_block = on.any(axis=2)
+    margin = np.where(on_block, np.minimum(own, under), own)
+    widths = 2.0 * np.linalg.norm(axes, axis=-1).min(axis=-1)  # (R, n): each block's narrower width
+    width = np.where(on_block, np.minimum(widths, widths[idx, support_of]), widths)
+    relative = margin / width
+    crit = np.argmin(relative, axis=1)
+    rel = relative[np.arange(r), crit]
+    # what falls first: the load of the highest interface that fails (the rule cannot say how far a
+    # collapse carries; the blocks below a failing interface may or may not go with it)
+    height = np.where(margin < 0, bottom, -np.inf)
+    first = np.argmax(height, axis=1)
+    failing = carried[np.arange(r), first] & np.isfinite(height[np.arange(r), first])[:, None]
+    rel = np.where(tree, rel, np.nan)
+    return BatchMargins(tree, rel, np.where(tree, margin[np.arange(r), crit], np.nan), failing & tree[:, None])

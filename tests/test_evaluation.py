@@ -193,7 +193,7 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
         for ep in eps:
             for st in ep["steps"]:
                 assert st["world_backend"] == "pybullet" and st["model_backend"] == "mujoco"
-                assert 0.0 <= st["p_stable"] <= 1.0 and st["rollouts"] > 0
+                assert 0.0 <= st["p_stable"] <= 1.0 and st["rollouts"] + st["rollouts_certified"] > 0
     for e in range(cfg.episodes):
         first = [records[s][e]["steps"][0] for s in cfg.strategies]
         # Same initial tower, same first observation, same block, same actuation draw for every strategy.
@@ -211,7 +211,8 @@ def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp
     # The baselines' one candidate to the cap, plus the belief samples that conditioning on the observed
     # tower standing rolled out.
     centre_steps = [st for ep in records["centre"] for st in ep["steps"]]
-    assert all(st["rollouts"] == cfg.samples_per_candidate + st["given_standing"]["draws"] for st in centre_steps)
+    assert all(st["rollouts"] + st["rollouts_certified"] == cfg.samples_per_candidate + st["given_standing"]["draws"]
+               for st in centre_steps)
     assert m["centre"]["rollouts_per_decision"] == np.mean([st["rollouts"] for st in centre_steps])
     report = ev.write_report(results, tmp_path / "report", sweep=[results], examples=1, prediction_sweep=[
         {"sensor_sigma_m": 0.001, "metrics": results["prediction_metrics"]}])
@@ -242,7 +243,8 @@ def test_cli_evaluate_with_the_model_on_pybullet_and_the_world_on_mujoco():
         (st,) = ep["steps"]
         assert st["world_backend"] == "mujoco" and st["model_backend"] == "pybullet"
         assert st["given_standing"]["draws"] == 13 and st["given_standing"]["p_tower_stands"] == 1.0  # 8 mm margin
-        assert st["rollouts"] == 10 + 13  # the candidate to the cap, and one round of belief samples
+        # the candidate to the cap, and one round of belief samples: simulated or certified
+        assert st["rollouts"] + st["rollouts_certified"] == 10 + 13
     assert results["records"]["centre"][0]["steps"][0]["commanded"]["u"] == pytest.approx(0.0)
 
 

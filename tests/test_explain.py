@@ -17,6 +17,7 @@ import pytest
 from stackcause.coordinator.episodes import load_episode
 from stackcause.coordinator.explain import ExplainPlan, parse_explain
 from stackcause.coordinator.local import run_plan
+from stackcause.coordinator.queries import PLANNERS
 from stackcause.coordinator.requests import Limits
 from stackcause import Client
 from stackcause.backends import create_backend
@@ -290,7 +291,7 @@ def test_one_and_two_farm_workers_give_the_in_process_answer(backend):
     from stackcause.coordinator.embedded import EmbeddedFarm
 
     request = {"episode": DET, **DET_REQUEST}
-    reference = run_plan(ExplainPlan(parse_explain(copy.deepcopy(request), Limits())), backend)
+    reference = run_plan(PLANNERS["explain"](copy.deepcopy(request), Limits(), 25), backend)
     answers = []
     with EmbeddedFarm(workers=1, backend="mujoco") as farm:
         with Client(farm.endpoint, timeout_s=120) as client:

@@ -17,6 +17,7 @@ import pytest
 from stackcause.coordinator.embedded import EmbeddedFarm
 from stackcause.coordinator.local import run_plan
 from stackcause.coordinator.plans import StabilityPlan
+from stackcause.coordinator.queries import PLANNERS
 from stackcause.coordinator.requests import Limits, parse_stability
 from stackcause import Client
 from stackcause.backends import create_backend
@@ -28,11 +29,13 @@ NOISE = {"sigma_x_m": 0.0005, "sigma_y_m": 0.0005}  # a noisy query runs every s
 
 pytestmark = pytest.mark.farm
 
-NOISY5 = {"samples": 300, "seed": 42, "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
+NOISY5 = {"physics_only": True,  # the farm's mechanics: every outcome simulated
+    "samples": 300, "seed": 42, "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
 
 
 def in_process(request: dict, backend: str = "mujoco") -> dict:
-    plan = StabilityPlan(parse_stability(request, Limits()))
+    """The in-process reference: the same query (certification included) on one backend in this process."""
+    plan = PLANNERS["stability"](request, Limits(), 25)
     with create_backend(backend) as be:
         return run_plan(plan, be)
 
@@ -192,7 +195,7 @@ def test_status_reports_workers_and_throughput(client):
 
 
 def test_a_worker_killed_mid_query_changes_nothing():
-    request = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "samples": 1500, "seed": 7,
+    request = {"physics_only": True, "tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "samples": 1500, "seed": 7,
                "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
     expected = in_process(request)
     with EmbeddedFarm(workers=2, backend="mujoco") as f, Client(f.endpoint, timeout_s=120) as c:
@@ -212,7 +215,7 @@ def test_a_worker_killed_mid_query_changes_nothing():
 
 
 def test_a_worker_that_joins_mid_query_gets_work():
-    request = {"tower": aligned(5).to_dict(), "samples": 3000, "seed": 1,
+    request = {"physics_only": True, "tower": aligned(5).to_dict(), "samples": 3000, "seed": 1,
                "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002}}
     with EmbeddedFarm(workers=1, backend="mujoco") as f, Client(f.endpoint, timeout_s=120) as c:
         box: dict = {}
@@ -284,7 +287,7 @@ def test_a_frozen_worker_times_out_its_jobs_are_redispatched_and_late_results_ig
     from stackcause.coordinator.dispatch import DispatchConfig
     from stackcause.coordinator.service import CoordinatorConfig
 
-    request = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "samples": 600, "seed": 9,
+    request = {"physics_only": True, "tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "samples": 600, "seed": 9,
                "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
     expected = in_process(request)
     config = CoordinatorConfig(dispatch=DispatchConfig(job_timeout_s=1.0))
@@ -311,12 +314,12 @@ def test_a_query_runs_only_on_workers_of_its_backend():
         f.add_worker(backend="pybullet")
         assert f.service.wait_for_workers(1, backend="pybullet", timeout_s=60)
         with Client(f.endpoint, timeout_s=120) as c:
-            answer = c.stability(column([0, 0.01]), samples=50, backend="pybullet", sensor_sigma_m=0.003)
+            answer = c.stability(column([0, 0.01]), samples=50, backend="pybullet", sensor_sigma_m=0.003, physics_only=True)
             assert answer["backend"] == "pybullet"
             workers = {w["backend"]: w for w in c.status()["workers"]}
             assert workers["pybullet"]["rollouts_done"] == 50
             assert workers["mujoco"]["rollouts_done"] == 0
-            request = {"tower": column([0, 0.01]).to_dict(), "samples": 50, "seed": 0, "backend": "pybullet",
+            request = {"physics_only": True, "tower": column([0, 0.01]).to_dict(), "samples": 50, "seed": 0, "backend": "pybullet",
                        "sensor_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
             same_estimate(answer, in_process(request, backend="pybullet"))
 

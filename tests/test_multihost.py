@@ -46,7 +46,8 @@ HOSTS = {"router": 1, "coord": 2, "w1": 11, "w2": 12, "client": 20}
 ROUTER = f"tls/{SUBNET}.1:7447"
 LEASE_S = 2.0  # lease_ms in deploy/worker-tls.toml
 
-NOISY5 = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "seed": 42,
+NOISY5 = {"physics_only": True,  # the farm's mechanics: every outcome simulated
+    "tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "seed": 42,
           "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
 
 

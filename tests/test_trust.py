@@ -34,9 +34,11 @@ from .towers import aligned, column
 pytestmark = pytest.mark.farm
 
 REPO = Path(__file__).resolve().parent.parent
-NOISY = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "seed": 42,
+NOISY = {"physics_only": True,  # the farm's mechanics: every outcome simulated
+    "tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), "seed": 42,
          "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
-STANDS = {"tower": aligned(3).to_dict(), "seed": 1, "sensor_noise": {"sigma_x_m": 0.001, "sigma_y_m": 0.001}}
+STANDS = {"physics_only": True,  # the farm's mechanics: every outcome simulated
+    "tower": aligned(3).to_dict(), "seed": 1, "sensor_noise": {"sigma_x_m": 0.001, "sigma_y_m": 0.001}}
 
 
 def in_process(name: str, request: dict) -> dict:
