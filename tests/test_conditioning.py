@@ -145,3 +145,47 @@ def test_tolerances_from_requests_are_checked():
         with pytest.raises(InvalidInput) as info:
             Tolerances.from_dict(bad)
         assert info.value.field == field
+
+
+def _noisy_tilted(examples_dir, seed: int = 4, tilt_deg: float = 1.0, sd_m: float = 0.002) -> dict:
+    data = json.loads((examples_dir / "tower5.json").read_text())
+    rng = np.random.default_rng(seed)
+    for b in data["blocks"]:
+        b["position"] = [v + rng.normal(0, sd_m) for v in b["position"]]
+        phi = rng.uniform(0, 2 * math.pi)
+        b["orientation"] = list(tilt_quat(tilt_deg, axis=(math.cos(phi), math.sin(phi), 0.0)))
+    return data
+
+
+@pytest.mark.parametrize("engine", ["mujoco", "pybullet"])
+def test_a_perceived_tower_is_answered_with_its_corrections_on_both_engines(examples_dir, engine):
+    from stackcause.backends import create_backend
+    from stackcause.coordinator.local import run_plan
+    from stackcause.coordinator.queries import PLANNERS
+    from stackcause.coordinator.requests import Limits
+
+    request = {"tower": _noisy_tilted(examples_dir), "samples": 40, "seed": 1, "backend": engine,
+               "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002}, "physics_only": True}
+    with create_backend(engine) as backend:
+        answer = run_plan(PLANNERS["stability"](request, Limits(), 25), backend)
+        assert answer["p_stable"] == 1.0  # as the clean tower: the tilts and offsets were noise
+        report = answer["conditioning"]
+        assert len(report["blocks"]) == 5 and report["max_tilt_deg"] == pytest.approx(1.0, abs=1e-3)
+        with pytest.raises(InvalidTower, match="tilted 7.00 degrees"):
+            PLANNERS["stability"]({**request, "tower": _noisy_tilted(examples_dir, tilt_deg=7.0)}, Limits(), 25)
+        strict = {**request, "conditioning": {"strict": True}}
+        with pytest.raises(InvalidTower, match="strict"):
+            PLANNERS["stability"](strict, Limits(), 25)
+
+
+def test_the_cli_prints_what_conditioning_changed(examples_dir, tmp_path):
+    import subprocess
+    import sys
+
+    path = tmp_path / "seen.json"
+    path.write_text(json.dumps(_noisy_tilted(examples_dir)))
+    out = subprocess.run([sys.executable, "-m", "stackcause.cli", "predict", str(path), "--workers", "1"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "P(stands) = 1" in out.stdout and "observation conditioned (5 blocks corrected" in out.stdout
+    assert "laid flat (1.00 deg)" in out.stdout
