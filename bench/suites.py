@@ -226,7 +226,6 @@ def bridges(count: int, seed: int = 0) -> list[SuiteTower]:
         slab = _block("slab", "slab", (float(rng.normal(0, 0.003)), 0.0), size=(slab_len, 0.06, 0.02))
         load_kind = str(rng.choice(["cube", "wide", "narrow", "bar"]))
         heavy = float(rng.uniform(1.0, 4.0))  # the load's density over the slab's
-        lsize = KINDS[load_kind]
         sign = float(rng.choice([-1, 1]))
         ly = float(rng.normal(0, 0.002))
         stack = int(rng.choice([0, 0, 1, 2, 3]))  # blocks stacked on the load

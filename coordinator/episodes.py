@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from stackcause import geometry
+from stackcause.jsonfile import read_json
 from stackcause.conditioning import ConditionedTower
 from stackcause.errors import InvalidInput, LimitExceeded
 from stackcause.noise import ActuationNoise, SensorNoise
@@ -179,15 +180,6 @@ def _check_command_on_tower(ep: Episode, where: str) -> None:
 
 def load_episode(path: Any, limits: Limits | None = None) -> dict[str, Any]:
     """Read an episode file and validate it (errors name the file and the field); returns the decoded object."""
-    import json
-    from pathlib import Path
-
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise InvalidInput(f"cannot read {path}: {exc.strerror}", field="file") from None
-    except json.JSONDecodeError as exc:
-        raise InvalidInput(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="file") from None
+    data = read_json(path, field="file", error=InvalidInput)
     parse_episode(data, limits or Limits())
     return data

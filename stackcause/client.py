@@ -306,14 +306,9 @@ class Client:
 
 def load_json_file(path: str | Path, field: str) -> Any:
     """A JSON file's content; an unreadable or malformed file is an :class:`InvalidInput` naming it."""
-    import json
+    from .jsonfile import read_json
 
-    try:
-        return json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise InvalidInput(f"cannot read {path}: {exc.strerror}", field=field) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InvalidInput(f"{path} is not valid JSON: {exc}", field=field) from None
+    return read_json(path, field=field)
 def _credential_name(config_file: str | Path) -> str | None:
     """``NAME`` if the zenoh config file authenticates as user ``client-NAME`` (deploy/make-dev-ca.sh's naming)."""
     try:

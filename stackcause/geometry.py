@@ -109,17 +109,7 @@ def footprint_overlap_depth(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: 
     when the rectangles share area, zero or negative when they only touch or are
     apart. ``c`` is ``(..., 2)``, ``a`` the half-axes ``(..., 2, 2)``.
     """
-    d = np.asarray(c2, dtype=float) - np.asarray(c1, dtype=float)
-    depth = np.full(d.shape[:-1], np.inf)
-    for axes in (a1, a2):
-        for k in range(2):
-            axis = axes[..., k, :]
-            norm = np.linalg.norm(axis, axis=-1)
-            n = axis / np.where(norm > 0, norm, 1.0)[..., None]
-            r1 = np.abs(np.sum(a1[..., 0, :] * n, -1)) + np.abs(np.sum(a1[..., 1, :] * n, -1))
-            r2 = np.abs(np.sum(a2[..., 0, :] * n, -1)) + np.abs(np.sum(a2[..., 1, :] * n, -1))
-            depth = np.minimum(depth, r1 + r2 - np.abs(np.sum(d * n, -1)))
-    return depth
+    return separation(c1, a1, c2, a2, with_direction=False)[0]
 
 
 def same_level(sizes: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -187,10 +177,11 @@ def settle_heights(sizes: np.ndarray, poses: np.ndarray, beside: np.ndarray | No
     return poses[0] if single else poses
 
 
-def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
+               with_direction: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Shallowest separating-axis overlap of footprints 1 and 2 (batched, like
     :func:`footprint_overlap_depth`), and the unit xy direction ``(..., 2)`` that
-    moves footprint 1 out of footprint 2 by that much."""
+    moves footprint 1 out of footprint 2 by that much (None without ``with_direction``)."""
     d = np.asarray(c1, dtype=float) - np.asarray(c2, dtype=float)
     depth = np.full(d.shape[:-1], np.inf)
     direction = np.zeros(d.shape)
@@ -204,10 +195,13 @@ def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray) -
             r2 = np.abs(np.sum(a2[..., 0, :] * u, -1)) + np.abs(np.sum(a2[..., 1, :] * u, -1))
             along = np.sum(d * u, -1)
             overlap = r1 + r2 - np.abs(along)
+            if not with_direction:
+                depth = np.minimum(depth, overlap)
+                continue
             better = (overlap < depth) & (norm > 0)
             depth = np.where(better, overlap, depth)
             direction = np.where(better[..., None], np.where((along >= 0)[..., None], u, -u), direction)
-    return depth, direction
+    return depth, (direction if with_direction else None)
 
 
 def polygon_clip(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:

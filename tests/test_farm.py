@@ -16,9 +16,8 @@ import pytest
 
 from stackcause.coordinator.embedded import EmbeddedFarm
 from stackcause.coordinator.local import run_plan
-from stackcause.coordinator.plans import StabilityPlan
 from stackcause.coordinator.queries import PLANNERS
-from stackcause.coordinator.requests import Limits, parse_stability
+from stackcause.coordinator.requests import Limits
 from stackcause import Client
 from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput, LimitExceeded, MalformedPayload, NoWorkers, QueryTimeout, UnknownQuery

@@ -568,7 +568,7 @@ def test_a_worker_credential_cannot_pose_as_intercept_or_evict_another_machine(n
     token = f"stackcause/workers/{w1['id']}/mujoco/{w1['capacity']}"
     # w2's credential: the very token of w1 and a look-alike, w1's job key and every job key, forged replies.
     attacker = Probe(hosts, "w2", d / "worker-w2-probe.json5")
-    attacker.call("pose", tokens=[token, token[:-1] + "7", f"stackcause/workers/w1/1-ab/mujoco/1"],
+    attacker.call("pose", tokens=[token, token[:-1] + "7", "stackcause/workers/w1/1-ab/mujoco/1"],
                   queryables=[f"stackcause/workers/{w1['id']}/jobs", "stackcause/workers/*/*/jobs"])
     try:
         time.sleep(0.5)

@@ -29,7 +29,6 @@ otherwise.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from ..jsonfile import read_json
 from ..errors import InvalidCamera, InvalidCatalog
 from .catalog import DICTIONARIES, MarkerKey, canonical_dictionary, marker_corners
 from .frames import Transform
@@ -174,12 +174,7 @@ class Camera:
 
 def load_camera(path: str | Path) -> Camera:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise InvalidCamera(f"cannot read {path}: {exc.strerror}", field="camera") from None
-    except json.JSONDecodeError as exc:
-        raise InvalidCamera(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="camera") from None
+    data = read_json(path, field="camera", error=InvalidCamera)
     return parse_camera(data)
 
 

@@ -30,7 +30,6 @@ bottom-left), are ``(-s/2, s/2)``, ``(s/2, s/2)``, ``(s/2, -s/2)``, ``(-s/2, -s/
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from ..jsonfile import read_json
 from ..errors import InvalidCatalog, InvalidTower
 from ..tower import Block, parse_block
 from .frames import Transform
@@ -182,12 +182,7 @@ class Catalog:
 
 def load_catalog(path: str | Path) -> Catalog:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise InvalidCatalog(f"cannot read {path}: {exc.strerror}", field="catalog") from None
-    except json.JSONDecodeError as exc:
-        raise InvalidCatalog(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="catalog") from None
+    data = read_json(path, field="catalog", error=InvalidCatalog)
     return parse_catalog(data)
 
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ..jsonfile import read_json
 from ..errors import PerceptionError
 from .catalog import MarkerKey, canonical_dictionary
 from .frames import Transform
@@ -68,12 +69,7 @@ class MarkerPoseList:
 
 def load_marker_poses(path: str | Path) -> MarkerPoseList:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise PerceptionError(f"cannot read {path}: {exc.strerror}", field="markers") from None
-    except json.JSONDecodeError as exc:
-        raise PerceptionError(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}", field="markers") from None
+    data = read_json(path, field="markers", error=PerceptionError)
     return parse_marker_poses(data)
 
 
