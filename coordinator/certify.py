@@ -17,8 +17,11 @@ runner as settled (``Step.settled``) and comes in again like a result, so certif
 plan on by itself and one step's work stays bounded. The plan cannot tell the difference and its
 answer depends on outcomes only, so determinism and batch-split independence are untouched. A
 certified row: ``fell`` as decided; ``block_fell`` the blocks the centre-of-mass rule says fall first (those
-carried by the highest failing interface; a collapse may carry more); displacement and tilt 0, simulated time NaN (none was simulated). Plans that need final poses
-(``record_final_poses``) are not wrapped. The answer says how many outcomes were simulated and how many
+carried by the highest failing interface); displacement and tilt 0, simulated time NaN (none was simulated).
+Which blocks a collapse takes with it is not a static question (a falling top knocks blocks off below it),
+so a plan that reports per-block fall probabilities (``reports_blocks_fell``: stability) has only its
+stands certified and its falls simulated. Jobs that record final poses (``record_final_poses``) are
+not certified. The answer says how many outcomes were simulated and how many
 certified (``answer["certification"]``); ``physics_only`` in a request turns it off.
 """
 
@@ -38,16 +41,18 @@ CERTIFY_BOUND = 0.05
 """Certified only beyond this relative margin (|margin| / the interface's narrower width), either way."""
 
 
-def certify(job: RolloutJob, bound: float = CERTIFY_BOUND) -> tuple[np.ndarray, RolloutOutcomes]:
+def certify(job: RolloutJob, bound: float = CERTIFY_BOUND, falls: bool = True) -> tuple[np.ndarray, RolloutOutcomes]:
     """Per rollout of ``job``: 1 certified stood, 0 certified fell, -1 to be simulated; and the certified
-    rows' outcomes (rows marked -1 are placeholders)."""
+    rows' outcomes (rows marked -1 are placeholders). With ``falls`` false only stands are certified
+    (for plans that report which blocks fell)."""
     bodies = job.scene.bodies
     sizes = np.array([b.size_m for b in bodies], dtype=float)
     masses = np.array([b.mass_kg for b in bodies], dtype=float)
     m = tree_margins_batch(sizes, masses, job.poses)
     verdict = np.full(job.rollouts, -1, dtype=np.int8)
     verdict[m.tree & (m.relative >= bound)] = 1
-    verdict[m.tree & (m.relative <= -bound)] = 0
+    if falls:
+        verdict[m.tree & (m.relative <= -bound)] = 0
     out = RolloutOutcomes.empty(job.rollouts, job.scene.n_blocks)
     out.fell[:] = verdict == 0
     out.block_fell[:] = m.failing & (verdict == 0)[:, None]
@@ -70,6 +75,7 @@ class CertifyingPlan:
         self.kind = plan.kind
         self.backend = plan.backend
         self.bound = bound
+        self.falls = not getattr(plan, "reports_blocks_fell", False)
         self._splits: dict[int, _Split] = {}  # sub-job key -> the plan's job it serves
         self._sub_of: dict[int, int] = {}  # the plan's job key -> its sub-job key
         self._next_key = 0
@@ -114,7 +120,7 @@ class CertifyingPlan:
                 verdict = np.full(job.rollouts, -1, dtype=np.int8)
                 certified = RolloutOutcomes.empty(job.rollouts, job.scene.n_blocks, with_poses=True)
             else:
-                verdict, certified = certify(job, self.bound)
+                verdict, certified = certify(job, self.bound, self.falls)
             rows = np.flatnonzero(verdict < 0)
             self.certified += job.rollouts - rows.size
             self.simulated += rows.size
@@ -131,6 +137,7 @@ class CertifyingPlan:
     def summary(self) -> dict[str, Any]:
         total = self.simulated + self.certified
         return {"simulated": self.simulated, "certified": self.certified, "bound": self.bound,
+                "outcomes": "stood and fell" if self.falls else "stood only",
                 "certified_fraction": self.certified / total if total else 0.0}
 
 

@@ -74,6 +74,7 @@ class StabilityPlan:
     """
 
     kind = "stability"
+    reports_blocks_fell = True  # per-block fall probabilities: certification settles stands only (coordinator/certify.py)
 
     def __init__(self, request: StabilityRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, window: int = 64):
         self.request = request

@@ -422,7 +422,9 @@ def _emit(answer: dict[str, Any], as_json: bool, text: str, draw: Callable[[], P
     cert = answer.get("certification")
     if cert and cert.get("certified"):
         print(f"  outcomes: {cert['simulated']} simulated, {cert['certified']} certified by the static-equilibrium "
-              f"oracle (margin beyond {cert['bound']:.0%} of the width either way; --physics-only simulates all)",
+              f"oracle ({'stands only: margin beyond' if cert.get('outcomes') == 'stood only' else 'margin beyond'} "
+              f"{cert['bound']:.0%} of the width{'' if cert.get('outcomes') == 'stood only' else ' either way'}; "
+              "--physics-only simulates all)",
               flush=True)
     if draw is not None:
         print(f"  picture: {draw()}", flush=True)

@@ -101,6 +101,18 @@ def test_a_certified_stability_query_gives_the_physics_only_estimate(backend):
     assert certified["certification"]["certified"] + certified["certification"]["simulated"] == 200
 
 
+def test_stability_reports_which_blocks_fell_as_physics_does(examples_dir, backend):
+    # Which blocks a collapse takes with it is not static: a stability query has its stands certified, its
+    # falls simulated, so its per-block fall probabilities are the physics-only ones.
+    tower = json.loads((examples_dir / "toppling.json").read_text())
+    request = {"tower": tower, "samples": 60, "seed": 2, "sensor_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
+    certified = run_plan(PLANNERS["stability"](dict(request), Limits(), 25), backend)
+    physics = run_plan(PLANNERS["stability"]({**request, "physics_only": True}, Limits(), 25), backend)
+    assert certified["blocks"] == physics["blocks"] and certified["p_stable"] == physics["p_stable"]
+    assert certified["certification"]["outcomes"] == "stood only"
+    assert certified["certification"]["simulated"] >= 60 - certified["stood"] > 0  # every fall was simulated
+
+
 def test_jobs_that_record_final_poses_are_always_simulated(backend):
     request = parse_stability({"tower": column([0, 0.0]).to_dict(), "samples": 30,
                                "sensor_noise": {"sigma_x_m": 0.001, "sigma_y_m": 0.001},
