@@ -124,6 +124,34 @@ def test_an_occluded_block_is_named_not_dropped(renderer, camera, catalog):
     assert err.value.details["blocks"] == ["red"]
 
 
+def test_a_block_seen_by_one_far_side_marker_is_never_seated_on_the_table_beside_its_support(catalog):
+    # bench.perception seed 1, 1 m, 42.5 degrees elevation: 'yellow' shows one side marker, whose other pose,
+    # moved along the line of sight, put it on the table 50 mm away (and 'purple' with it). Resting there passes
+    # through 'orange'; its level is not read from the marker's depth any more, and what is left is refused as
+    # ambiguous rather than answered wrong.
+    from stackcause.errors import PerceptionError
+    from stackcause.perception.rendering import ImageEffects
+    from stackcause.tower import parse_tower
+
+    def cube(name, x, y, z, qz, qw):
+        return {"name": name, "size": [0.05] * 3, "mass": 0.1, "friction": 0.5, "position": [x, y, z],
+                "orientation": [0.0, 0.0, qz, qw]}
+
+    truth = parse_tower({"blocks": [cube("orange", 0.0, 0.0, 0.025, 0.131367, 0.991334),
+                                    cube("yellow", -0.002325, -0.007117, 0.075, 0.042660, 0.999090),
+                                    cube("purple", 0.003683, -0.012387, 0.125, 0.486474, 0.873695)]})
+    camera = load_camera(EXAMPLES / "camera.json")
+    with Renderer(camera.intrinsics, supersample=2) as r:
+        image = r.render(truth, catalog, orbit(1.0, 68.26685596094913, 42.51247507579048, (0, 0, 0.075)), camera.board,
+                         ImageEffects(0.5, 2.0, seed=1010))
+    try:
+        seen = perceive(image, camera, catalog, ReconstructionOptions(absent=syn.absent(catalog, truth)))
+    except PerceptionError as exc:
+        assert "ambiguous" in str(exc) and exc.details["block"] == "yellow"
+    else:
+        assert_close(seen.tower, truth)
+
+
 def test_a_marker_on_no_catalogue_block_is_an_error(renderer, camera, catalog):
     truth = syn.side_by_side(catalog)
     image = renderer.render(truth, catalog, orbit(0.7, -100, 40, (0, 0, 0.05)), camera.board)

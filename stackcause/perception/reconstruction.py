@@ -20,8 +20,9 @@
    position than the catalogue says, or two blocks carrying one block's markers).
 4. **Order.** Blocks are listed bottom to top by the height of their lowest point.
 5. **Rest.** With rays, each block, bottom to top, is laid flat and moved along its line of sight to
-   rest on the highest top under its footprint (or the table), and its x, y and yaw are fitted to its
-   corners' rays there. A marker's distance along the line of sight is the least certain thing a camera
+   rest at a level it can rest at (the table, or the top of blocks under it: something carries it
+   there and it passes through nothing placed before it; every such level is tried, since its depth
+   along the line of sight does not tell), and its x, y and yaw are fitted to its corners' rays there. A marker's distance along the line of sight is the least certain thing a camera
    measures (a 3 cm marker seen 30 px wide puts it a few millimetres off), and a block resting on a
    known support no longer needs it. Whether a block may be laid flat and seated is judged by the rays:
    a block whose corners a resting block cannot explain within ``max_residual_px`` is refused (it leans
@@ -60,6 +61,8 @@ MAX_COMBINATIONS = 256
 TIE_FACTOR = 1.25  # pose hypotheses of one block whose resting residuals are this close explain the view equally well
 TIE_SLACK_PX = 0.3
 AMBIGUOUS_M = 0.005  # tied hypotheses closer than this are the same answer
+LEVEL_TOLERANCE_M = 0.002  # tops this close are one level
+PASS_THROUGH_M = 0.010  # footprints of blocks sharing height overlapping more than this: one passes through the other
 
 
 @dataclass(frozen=True)
@@ -296,40 +299,42 @@ def _rest_on_rays(blocks: list[tuple[BlockSpec, list[Transform], list[tuple[Mark
     """Poses ``(n, 7)``: each block laid flat, resting on what is under it, x, y and yaw fitted to its corners' rays;
     and which of each block's pose hypotheses that came from.
 
-    Bottom to top: a block's support height is the highest top among the blocks below whose footprint
-    overlaps its own (or the table); it is moved along its line of sight to that height and its x, y and
-    yaw fitted there; if that changes what is under it, once more (at most four times). Of a block's
-    hypotheses (a single marker's two poses), the one whose resting block explains the rays best wins."""
+    Bottom to top. How far along its line of sight a block is, is the least certain thing its markers
+    give, so its level is not read from it: every level it could rest at (the table, or the top of a
+    block placed before it) is tried. At each, the block is moved along its line of sight to that height
+    and its x, y and yaw fitted to its corners' rays; the level is possible if the block there rests on
+    something at that level (the table, or blocks whose tops are there and whose footprints it
+    overlaps) and does not pass through any block placed before it (footprints overlapping by more
+    than :data:`PASS_THROUGH_M` where their vertical extents overlap). Of all hypotheses (a single
+    marker's two poses) and possible levels, the one whose resting block explains the rays best wins."""
     sizes = observation.sizes
-    beside = geometry.same_level(sizes, observation.poses)
     poses = observation.poses.copy()
     tops = np.zeros(len(blocks))
     chosen: list[int] = []
     camera = view.table_from_camera.translation_m
     for i, (spec, hypotheses, seen) in enumerate(blocks):
         trials: list[tuple[float, np.ndarray, float, int]] = []
+        levels = sorted({0.0, *(round(float(t), 6) for t in tops[:i])})
+        fallback: list[tuple[float, np.ndarray, float, int]] = []
         for k, hypothesis in enumerate(hypotheses):
-            trial = poses.copy()
             flat, _ = lay_flat(hypothesis.quaternion())
-            trial[i, :3], trial[i, 3:7] = hypothesis.translation_m, flat
             hz = float(geometry.half_height(sizes[i], flat))
-            carriers_before: tuple[int, ...] | None = None
-            top = hz * 2
-            for _ in range(4):
-                carriers = _carriers(i, trial, sizes, beside)
-                if carriers == carriers_before:
-                    break
-                base = max((tops[j] for j in carriers), default=0.0)
-                z = base + hz
-                ray = trial[i, :3] - camera
-                xy = camera[:2] + ray[:2] * (z - camera[2]) / ray[2] if abs(ray[2]) > 1e-9 else trial[i, :2]
-                start = Transform(geometry.quat_to_matrix(trial[i, 3:7]), np.array([xy[0], xy[1], z]))
+            for level in levels:
+                trial = poses.copy()
+                z = level + hz
+                ray = hypothesis.translation_m - camera
+                xy = camera[:2] + ray[:2] * (z - camera[2]) / ray[2] if abs(ray[2]) > 1e-9 else hypothesis.translation_m[:2]
+                start = Transform(geometry.quat_to_matrix(flat), np.array([xy[0], xy[1], z]))
                 fit = _fit_resting(spec, seen, view, start)
                 trial[i, :3], trial[i, 3:7] = fit.translation_m, fit.quaternion()
-                top = z + hz
-                carriers_before = carriers
-            residual = _rms_px(_ray_residuals(spec, seen, view, Transform.from_pose(trial[i, :3], trial[i, 3:7])), view)
-            trials.append((residual, trial, top, k))
+                residual = _rms_px(_ray_residuals(spec, seen, view, fit), view)
+                entry = (residual, trial, z + hz, k)
+                fallback.append(entry)
+                if _possible_rest(i, trial, sizes, tops, level):
+                    trials.append(entry)
+        if not trials:
+            # Nowhere it could rest explains it: keep the best fit; the conditioning or the residual check refuses it.
+            trials = fallback
         best = min(trials, key=lambda t: t[0])
         tied = [t for t in trials if t[0] <= TIE_FACTOR * best[0] + TIE_SLACK_PX]
         if len(tied) > 1:
@@ -349,6 +354,25 @@ def _rest_on_rays(blocks: list[tuple[BlockSpec, list[Transform], list[tuple[Mark
         poses[i], tops[i] = best[1][i], best[2]
         chosen.append(best[3])
     return poses, chosen
+
+
+def _possible_rest(i: int, poses: np.ndarray, sizes: np.ndarray, tops: np.ndarray, level: float) -> bool:
+    """Whether block ``i`` of ``poses`` (the blocks before it placed, their tops ``tops``) rests at ``level``:
+    something carries it there and it passes through nothing placed before it."""
+    if i == 0:
+        return level == 0.0
+    axes = geometry.footprint_axes(sizes[: i + 1], poses[: i + 1, 3:7])
+    depth = np.array([float(geometry.footprint_overlap_depth(poses[i, :2], axes[i], poses[j, :2], axes[j]))
+                      for j in range(i)])
+    hz = float(geometry.half_height(sizes[i], poses[i, 3:7]))
+    bottoms = tops[:i] - 2 * np.array([float(geometry.half_height(sizes[j], poses[j, 3:7])) for j in range(i)])
+    below = tops[:i] <= level + LEVEL_TOLERANCE_M  # blocks under or level with this one's bottom
+    carried = np.any(below & (np.abs(tops[:i] - level) <= LEVEL_TOLERANCE_M) & (depth > geometry.OVERLAP_EPS_M))
+    if level > 0.0 and not carried:
+        return False
+    # a block it shares height with (not under it) must not overlap it by more than perception noise
+    shares_height = ~below & (bottoms < level + 2 * hz - LEVEL_TOLERANCE_M)
+    return not np.any(shares_height & (depth > PASS_THROUGH_M))
 
 
 def _pose_gap_m(trials: list[tuple[float, np.ndarray, float, int]], i: int) -> float:
