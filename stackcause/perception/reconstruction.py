@@ -61,6 +61,8 @@ MAX_COMBINATIONS = 256
 TIE_FACTOR = 1.25  # pose hypotheses of one block whose resting residuals are this close explain the view equally well
 TIE_SLACK_PX = 0.3
 AMBIGUOUS_M = 0.005  # tied hypotheses closer than this are the same answer
+LEVEL_TIE_FACTOR = 2.0  # levels whose resting fits are this close (plus the slack) are told apart by nothing but depth
+LEVEL_TIE_SLACK_PX = 0.5
 LEVEL_TOLERANCE_M = 0.002  # tops this close are one level
 PASS_THROUGH_M = 0.010  # footprints of blocks sharing height overlapping more than this: one passes through the other
 
@@ -259,7 +261,7 @@ def reconstruct(sightings: Sequence[MarkerSighting], catalog: Catalog, view: Vie
     if have_rays and opt.refine:
         # Tilts and heights seen from one view are judged by the rays below (max_residual_px), not by the
         # conditioning's tolerances: a single small marker's tilt and distance are the least certain things it gives.
-        rested, chosen = _rest_on_rays([(f[0], f[1], f[4]) for f in fused], observation, view)
+        rested, chosen = _rest_on_rays([(f[0], f[1], f[4]) for f in fused], observation, view, opt.max_residual_px)
         observation = observation.with_poses(np.array([np.concatenate([f[1][k].translation_m, f[1][k].quaternion()])
                                                        for f, k in zip(fused, chosen)]))
         perceived = observation.with_poses(rested)
@@ -295,18 +297,20 @@ def reconstruct(sightings: Sequence[MarkerSighting], catalog: Catalog, view: Vie
 
 
 def _rest_on_rays(blocks: list[tuple[BlockSpec, list[Transform], list[tuple[MarkerSighting, MarkerSpec]]]],
-                  observation: Tower, view: View) -> tuple[np.ndarray, list[int]]:
+                  observation: Tower, view: View,
+                  max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) -> tuple[np.ndarray, list[int]]:
     """Poses ``(n, 7)``: each block laid flat, resting on what is under it, x, y and yaw fitted to its corners' rays;
     and which of each block's pose hypotheses that came from.
 
-    Bottom to top. How far along its line of sight a block is, is the least certain thing its markers
-    give, so its level is not read from it: every level it could rest at (the table, or the top of a
-    block placed before it) is tried. At each, the block is moved along its line of sight to that height
-    and its x, y and yaw fitted to its corners' rays; the level is possible if the block there rests on
-    something at that level (the table, or blocks whose tops are there and whose footprints it
-    overlaps) and does not pass through any block placed before it (footprints overlapping by more
-    than :data:`PASS_THROUGH_M` where their vertical extents overlap). Of all hypotheses (a single
-    marker's two poses) and possible levels, the one whose resting block explains the rays best wins."""
+    Bottom to top. A block rests at a level: the table, or the top of a block placed before it. It is
+    moved along its line of sight to that height and its x, y and yaw fitted to its corners' rays there;
+    the level is possible if the block there rests on something at that level (the table, or blocks
+    whose tops are there and whose footprints it overlaps) and passes through no block placed before it
+    (footprints overlapping by more than :data:`PASS_THROUGH_M` where their heights overlap). Its
+    markers' depth is the least certain thing they give, but still tells the level apart: of the
+    possible levels, the one nearest to where the markers put it is taken (with none possible, the
+    nearest; the conditioning or the residual check then refuses it). Of a block's hypotheses (a single
+    marker's two poses), the one whose resting block explains the rays best wins."""
     sizes = observation.sizes
     poses = observation.poses.copy()
     tops = np.zeros(len(blocks))
@@ -315,26 +319,42 @@ def _rest_on_rays(blocks: list[tuple[BlockSpec, list[Transform], list[tuple[Mark
     for i, (spec, hypotheses, seen) in enumerate(blocks):
         trials: list[tuple[float, np.ndarray, float, int]] = []
         levels = sorted({0.0, *(round(float(t), 6) for t in tops[:i])})
-        fallback: list[tuple[float, np.ndarray, float, int]] = []
         for k, hypothesis in enumerate(hypotheses):
             flat, _ = lay_flat(hypothesis.quaternion())
             hz = float(geometry.half_height(sizes[i], flat))
+            nearest = min(levels, key=lambda level: abs(level + hz - float(hypothesis.translation_m[2])))
+            at_levels = []  # (residual, poses, top, level, possible)
             for level in levels:
                 trial = poses.copy()
                 z = level + hz
                 ray = hypothesis.translation_m - camera
                 xy = camera[:2] + ray[:2] * (z - camera[2]) / ray[2] if abs(ray[2]) > 1e-9 else hypothesis.translation_m[:2]
-                start = Transform(geometry.quat_to_matrix(flat), np.array([xy[0], xy[1], z]))
-                fit = _fit_resting(spec, seen, view, start)
+                fit = _fit_resting(spec, seen, view, Transform(geometry.quat_to_matrix(flat), np.array([xy[0], xy[1], z])))
                 trial[i, :3], trial[i, 3:7] = fit.translation_m, fit.quaternion()
                 residual = _rms_px(_ray_residuals(spec, seen, view, fit), view)
-                entry = (residual, trial, z + hz, k)
-                fallback.append(entry)
-                if _possible_rest(i, trial, sizes, tops, level):
-                    trials.append(entry)
-        if not trials:
-            # Nowhere it could rest explains it: keep the best fit; the conditioning or the residual check refuses it.
-            trials = fallback
+                at_levels.append((residual, trial, z + hz, level, _possible_rest(i, trial, sizes, tops, level)))
+            # Levels its rays allow: possible, and explaining the corners within the residual limit. The markers'
+            # depth cannot be trusted to choose among them (a far 3 cm marker puts it centimetres off), so two
+            # such levels at which the tower seen so far stands make the block ambiguous.
+            allowed = [t for t in at_levels if t[4] and t[0] <= max_residual_px]
+            if allowed:
+                fit_best = min(t[0] for t in allowed)
+                allowed = [t for t in allowed if t[0] <= LEVEL_TIE_FACTOR * fit_best + LEVEL_TIE_SLACK_PX]
+            if len(allowed) > 1:
+                from ..equilibrium import static_margin
+
+                allowed = [t for t in allowed if static_margin(Tower(observation.with_poses(t[1]).blocks[: i + 1])) > 0] or allowed
+            if len(allowed) > 1 and _pose_gap_m([(t[0], t[1], t[2], k) for t in allowed], i) > AMBIGUOUS_M:
+                levels_text = ", ".join(f"{'on the table' if t[3] == 0 else f'at {t[3] * 100:.1f} cm'} ({t[0]:.2f} px)"
+                                        for t in allowed)
+                raise PerceptionError(
+                    f"block {spec.name!r} is ambiguous from this view: along its line of sight it could rest {levels_text}, "
+                    "and its markers' distance from the camera does not tell which; a nearer view, or one that shows "
+                    "what it rests on, decides", field="perceived.blocks", block=spec.name)
+            chosen_level = allowed[0] if allowed else next(
+                (t for t in sorted(at_levels, key=lambda t: t[0]) if t[4]),
+                next(t for t in at_levels if t[3] == nearest))
+            trials.append((chosen_level[0], chosen_level[1], chosen_level[2], k))
         best = min(trials, key=lambda t: t[0])
         tied = [t for t in trials if t[0] <= TIE_FACTOR * best[0] + TIE_SLACK_PX]
         if len(tied) > 1:
