@@ -80,6 +80,10 @@ def estimate_cost(kind: str, request: Any) -> QueryCost:
         return _placement_cost(request)
     if kind == "explain":
         return _explain_cost(request)
+    if kind == "sequence":
+        from .sequence import sequence_cost
+
+        return sequence_cost(request)
     raise ValueError(f"no cost model for query kind {kind!r}")
 
 

@@ -55,6 +55,12 @@ def _parse_explain(request: Any, limits: Limits) -> Any:
     return parse_explain(request, limits)
 
 
+def _parse_sequence(request: Any, limits: Limits) -> Any:
+    from .sequence import parse_sequence
+
+    return parse_sequence(request, limits)
+
+
 def _certified(plan: QueryPlan, physics_only: bool) -> QueryPlan:
     """Outcomes the oracle settles are certified, not simulated, unless the request asks for physics only."""
     return plan if physics_only else CertifyingPlan(plan)
@@ -79,16 +85,26 @@ def _build_explain(parsed: Any, job_rollouts: int) -> QueryPlan:
     return ReportsConditioning(plan, parsed.episode.observation)
 
 
+def _build_sequence(parsed: Any, job_rollouts: int) -> QueryPlan:
+    from .sequence import make_sequence_plan
+
+    # the search's own jobs record final poses and are never certified; the evidence's may be
+    plan = _certified(make_sequence_plan(parsed, job_rollouts=job_rollouts), parsed.physics_only)
+    return ReportsConditioning(plan, parsed.observation)
+
+
 PARSERS: dict[str, Callable[[Any, Limits], Any]] = {
     "stability": parse_stability,
     "placement": _parse_placement,
     "explain": _parse_explain,
+    "sequence": _parse_sequence,
 }
 
 BUILDERS: dict[str, Callable[[Any, int], QueryPlan]] = {
     "stability": _build_stability,
     "placement": _build_placement,
     "explain": _build_explain,
+    "sequence": _build_sequence,
 }
 
 

@@ -133,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     _perception_arguments(p, required=False)
     p.set_defaults(func=cmd_place)
 
+    _build_subcommand(sub)
+
     p = sub.add_parser("perceive", help="the tower in a camera image (ArUco/AprilTag markers) or in a list of marker poses")
     p.add_argument("source", type=Path, metavar="IMAGE.png|MARKERS.json",
                    help="an image, or marker poses another detector estimated (docs/perception.md)")
@@ -561,6 +563,83 @@ def cmd_place(args: argparse.Namespace) -> int:
 
         draw = functools.partial(placement_picture, tower, answer, args.plot, title=args.tower.name)
     _emit(answer, args.json, format_placement(answer), draw)
+    return 0
+
+
+def _build_subcommand(sub: Any) -> None:
+    """``stackcause build``: the sequence query (docs/sequence.md)."""
+    from stackcause.coordinator.sequence.model import (DEFAULT_BEAM, DEFAULT_BUDGET, DEFAULT_SEQUENCE_GRID,
+                                                       DEFAULT_SEQUENCE_SAMPLES, MAX_HORIZON)
+
+    p = sub.add_parser("build", help="which block next and where: plan the whole sequence with look-ahead")
+    p.add_argument("tower", type=Path, metavar="TOWER.json", help="the observed tower")
+    p.add_argument("--blocks", type=Path, nargs="+", required=True, metavar="BLOCK.json",
+                   help="the blocks still to place (size, mass, friction), in order for --order fixed")
+    p.add_argument("--order", choices=("fixed", "free"), default="fixed",
+                   help="place the blocks as listed (fixed, default) or let the planner choose the order (free)")
+    p.add_argument("--horizon", type=int, default=None, metavar="H",
+                   help=f"steps to look ahead (default: every block, at most {MAX_HORIZON})")
+    p.add_argument("--objective", choices=("complete", "height", "target"), default=None,
+                   help="complete every block (default), maximise expected height, or reach --target-height")
+    p.add_argument("--target-height", type=float, default=None, metavar="M",
+                   help="reach this height (metres above the table); implies --objective target")
+    p.add_argument("--threshold", type=float, default=0.0, metavar="P",
+                   help="per-step P(stands) a step must reach, as in the centroid rule (default 0: none)")
+    p.add_argument("--budget", type=int, default=DEFAULT_BUDGET, metavar="N",
+                   help=f"rollouts the search may use (default {DEFAULT_BUDGET}); the best plan so far is returned")
+    p.add_argument("--samples", type=int, default=DEFAULT_SEQUENCE_SAMPLES, metavar="N",
+                   help=f"samples per candidate at the last elimination round (default {DEFAULT_SEQUENCE_SAMPLES})")
+    p.add_argument("--beam", type=int, default=DEFAULT_BEAM, help=f"beam width (default {DEFAULT_BEAM})")
+    p.add_argument("--grid", type=int, default=DEFAULT_SEQUENCE_GRID,
+                   help=f"N x N candidate positions per support face (default {DEFAULT_SEQUENCE_GRID})")
+    p.add_argument("--yaws", type=float, nargs="+", default=None, metavar="RADIANS",
+                   help="candidate yaws relative to the support block (default 0)")
+    p.add_argument("--sensor-sigma", type=float, default=defaults.SENSOR_SIGMA_M, metavar="METRES")
+    p.add_argument("--sensor-sigma-yaw", type=float, default=defaults.SENSOR_SIGMA_YAW_RAD, metavar="RADIANS")
+    p.add_argument("--actuation-sigma", type=float, default=defaults.ACTUATION_SIGMA_M, metavar="METRES")
+    p.add_argument("--seed", type=int, default=defaults.SEED)
+    p.add_argument("--no-given-standing", dest="given_standing", action="store_false",
+                   help="do not condition the belief on the observed tower standing")
+    _physics_only_argument(p)
+    _farm_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+                   help="the tower with the planned blocks at their poses, coloured by P(step)")
+    p.set_defaults(func=cmd_build)
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from stackcause.coordinator.sequence import format_sequence
+
+    from .client import load_json_file
+    from .tower import load_tower
+
+    _require_pictures(args)
+    tower = load_tower(args.tower, check_physics=False)
+    blocks = [load_json_file(path, f"blocks[{k}]") for k, path in enumerate(args.blocks)]
+    options: dict[str, Any] = {"samples": args.samples, "beam": args.beam, "grid": args.grid}
+    if args.yaws is not None:
+        options["yaws"] = args.yaws
+    if not args.given_standing:
+        options["given_standing"] = False
+    if args.physics_only:
+        options["physics_only"] = True
+    with _client(args) as client:
+        with _progress(str(args.tower)) as bar:
+            answer = client.sequence(
+                tower, blocks, order=args.order, horizon=args.horizon, objective=args.objective,
+                target_height=args.target_height, step_threshold=args.threshold, budget=args.budget,
+                sensor_sigma_m=args.sensor_sigma, sensor_sigma_yaw_rad=args.sensor_sigma_yaw,
+                actuation_sigma_m=args.actuation_sigma, seed=args.seed, backend=args.backend, progress=bar,
+                **options,
+            )
+    answer = {"tower": str(args.tower), **answer}
+    draw = None
+    if args.plot is not None:
+        from .pictures import sequence_picture
+
+        draw = functools.partial(sequence_picture, tower, answer, args.plot, title=args.tower.name)
+    _emit(answer, args.json, format_sequence(answer), draw)
     return 0
 
 

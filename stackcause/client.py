@@ -199,6 +199,49 @@ class Client:
             request["backend"] = backend
         return self.query("placement", request, progress=progress)
 
+    def sequence(
+        self,
+        tower: Tower | dict[str, Any] | str | Path,
+        blocks: list[dict[str, Any] | str | Path],
+        *,
+        order: str = "fixed",
+        horizon: int | None = None,
+        objective: str | None = None,
+        target_height: float | None = None,
+        step_threshold: float = 0.0,
+        budget: int | None = None,
+        sensor_sigma_m: float = defaults.SENSOR_SIGMA_M,
+        sensor_sigma_yaw_rad: float = defaults.SENSOR_SIGMA_YAW_RAD,
+        actuation_sigma_m: float = defaults.ACTUATION_SIGMA_M,
+        actuation_sigma_yaw_rad: float = defaults.ACTUATION_SIGMA_YAW_RAD,
+        seed: int = defaults.SEED,
+        backend: str | None = None,
+        progress: ProgressCallback | None = None,
+        **options: Any,
+    ) -> dict[str, Any]:
+        """Which block next and where, looking ahead over the whole sequence (docs/sequence.md).
+
+        ``blocks`` are the blocks still to place (dicts or JSON files); ``order`` "fixed" (as listed) or "free";
+        the answer's ``execute`` is the step to carry out now: observe again and ask again after it (receding
+        horizon). ``options`` are the other request fields (``samples``, ``beam``, ``grid``, ``yaws``, ...)."""
+        request: dict[str, Any] = {
+            "tower": _tower_dict(tower),
+            "blocks": [load_json_file(b, f"blocks[{k}]") if isinstance(b, (str, Path)) else b
+                       for k, b in enumerate(blocks)],
+            "order": order,
+            "step_threshold": step_threshold,
+            "sensor_noise": {"sigma_x_m": sensor_sigma_m, "sigma_y_m": sensor_sigma_m, "sigma_yaw_rad": sensor_sigma_yaw_rad},
+            "actuation_noise": {"sigma_x_m": actuation_sigma_m, "sigma_y_m": actuation_sigma_m,
+                                "sigma_yaw_rad": actuation_sigma_yaw_rad},
+            "seed": seed,
+            **options,
+        }
+        for name, value in (("horizon", horizon), ("objective", objective), ("target_height", target_height),
+                            ("budget", budget), ("backend", backend)):
+            if value is not None:
+                request[name] = value
+        return self.query("sequence", request, progress=progress)
+
     def status(self) -> dict[str, Any]:
         return self.query("status", {})
 

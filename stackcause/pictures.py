@@ -297,3 +297,37 @@ def stability_picture(tower: Tower, answer: dict[str, Any], path: str | Path, ti
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 1))
     fig.colorbar(sm, ax=[ax_side, ax_top], label="P(block falls)", shrink=0.8)
     return _save(fig, path)
+
+
+def sequence_tower(tower: Tower, answer: dict[str, Any]) -> Tower:
+    """The observed tower with every planned block at its nominal pose (the sequence query's plan)."""
+    from .tower import parse_block
+
+    by_name = {b["name"]: b for b in answer["blocks"]}
+    out = tower
+    for step in answer["plan"]:
+        spec = by_name[step["block"]]
+        out = out.with_block(parse_block({**spec, "position": [step["x"], step["y"], step["z"]],
+                                          "orientation": step["orientation"]}))
+    return out
+
+
+def sequence_picture(tower: Tower, answer: dict[str, Any], path: str | Path, title: str | None = None) -> Path:
+    """Side and top views of the planned tower, each planned block coloured by its P(step), labelled with its
+    step number; the first step (the one to execute) hatched."""
+    plt = _pyplot()
+    planned = sequence_tower(tower, answer)
+    fig, (ax_side, ax_top) = plt.subplots(1, 2, figsize=(10, 4.8), layout="constrained")
+    cmap = plt.get_cmap("RdYlGn")
+    n0 = tower.n_blocks
+    colours = ["lightgrey"] * n0 + [cmap(s["p_step"]) for s in answer["plan"]]
+    labels = [b.name for b in tower.blocks] + [f"{s['step'] + 1}: {s['block']}\n{s['p_step']:.2f}"
+                                               for s in answer["plan"]]
+    draw_tower(ax_side, ax_top, planned, colours, labels, highlight=n0 if answer["plan"] else None)
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 1))
+    fig.colorbar(sm, ax=[ax_side, ax_top], label="P(step stands | the steps before stood)", shrink=0.8)
+    p = answer.get("p_complete")
+    fig.suptitle((title + ": " if title else "") + f"{answer['steps_planned']} step(s), {answer['order']} order, "
+                 + (f"P(whole sequence) = {p:.3f}, " if p is not None else "")
+                 + f"{answer['search']['rollouts_search']} rollouts; step 1 (hatched) is executed now")
+    return _save(fig, path)

@@ -31,7 +31,7 @@ from .physics import POSE_WIDTH, BlockBody, RolloutOutcomes, Scene, SimSettings
 
 API_VERSION = 1
 API_PREFIX = f"stackcause/api/v{API_VERSION}"
-QUERY_NAMES = ("stability", "placement", "explain", "status")
+QUERY_NAMES = ("stability", "placement", "explain", "sequence", "status")
 WORKERS_PREFIX = "stackcause/workers"
 
 MAX_REQUEST_BYTES = 256 * 1024

@@ -1,0 +1,462 @@
+"""The sequence query's plan: an anytime beam search over block orders and poses, as a pure state machine.
+
+A *node* is a prefix of the sequence: which blocks were placed, in which order, at which candidate poses. Its
+per-sample record says, for each sample k of the (standing) belief, whether every step so far stood and, if
+so, the engine's final poses: the world the next step is planned in (so later steps are planned over samples
+of the outcome, not over the nominal tower). Children of a node are (next block, candidate pose) pairs.
+
+The search is a sequence of *passes* with a growing beam width and sample count ((1, 16), (2, 32), ... up
+to the request's ``beam`` and ``samples``). A pass walks the steps depth by depth; at each depth the children
+of the beam are compared by *sequential elimination*: every child is rolled out on samples [0, 4), the best
+third is kept (at least the beam width), those are rolled out on [0, 8), and so on, doubling to the pass's
+sample count, where the beam of the next depth is chosen (the best child of each distinct block order
+first, so a free order keeps several orders alive, then the rest by rank). The previous pass's best plan is
+always kept in the beam, so a later pass compares its plan with the earlier one on the same samples.
+
+Common random numbers: sample k of every node has the same belief sample and the same noise at each step
+(coordinator/sequence/model.py), so children are compared on paired samples, and outcomes are memoised by
+(node, sample): a later pass reuses every rollout an earlier one ran.
+
+Rollouts are asked for in *waves* (one elimination round), and nothing is decided until the whole wave is
+back, so the answer depends only on the outcomes: not on worker count, arrival order or job size. A wave is
+submitted only if it fits in what is left of the rollout budget; otherwise the search ends and the answer is
+the best plan of the last finished pass (or, if none finished, the best prefix found, ``complete: false``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+import numpy as np
+
+from stackcause import geometry
+from stackcause.noise import sample_true_states
+from stackcause.physics import RolloutOutcomes
+
+from ..plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
+from .model import (
+    FIRST_LOOK,
+    TARGET_TOLERANCE_M,
+    Candidate,
+    SequenceRequest,
+    candidates_for,
+    commanded,
+    drop_block,
+    face_half_extents,
+    scene_for,
+    step_initial_poses,
+    tops_of,
+    tower_support,
+)
+
+KEEP_FRACTION = 1.0 / 3.0  # of the children still in the race, kept at each elimination round
+FIRST_PASS_SAMPLES = 16
+
+
+@dataclass(eq=False)
+class Node:
+    """A prefix of the sequence and what its samples did."""
+
+    key: tuple[tuple[int, int], ...]  # ((block index, candidate index), ...)
+    parent: "Node | None"
+    candidate: Candidate | None
+    sizes: np.ndarray  # (n_t, 3) of the world after this prefix
+    support: int  # the block the next step rests on
+    nominal: np.ndarray  # (n_t, 7) the tower if every command were executed exactly
+    stood: np.ndarray  # (cap,) int8: 1 every step stood, 0 a step fell, -1 not known
+    chunks: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (idx, final poses) simulated
+    final: np.ndarray | None = None  # (cap, n_t, 7), consolidated when the node becomes a parent
+    top: np.ndarray | None = None  # (cap,) top height of each sample's outcome (NaN unknown)
+    live: np.ndarray | None = None  # (cap,) bool: in a job not yet back
+    dead_end: bool = False  # no remaining block fits on its top
+
+    @property
+    def depth(self) -> int:
+        return len(self.key)
+
+    @property
+    def blocks(self) -> tuple[int, ...]:
+        return tuple(b for b, _ in self.key)
+
+    def worlds(self, idx: np.ndarray) -> np.ndarray:
+        if self.final is None:
+            self.consolidate()
+        assert self.final is not None
+        return self.final[idx]
+
+    def consolidate(self) -> None:
+        if not self.chunks:
+            return  # the root (its worlds are the belief samples) or a node with nothing simulated
+        cap = len(self.stood)
+        final = np.full((cap,) + self.nominal.shape, np.nan)
+        for idx, poses in self.chunks:
+            final[idx] = poses
+        self.final = final
+
+
+class _OutOfBudget(Exception):
+    pass
+
+
+class SequencePlan:
+    """The sequence query (see the module docstring)."""
+
+    kind = "sequence"
+
+    def __init__(self, request: SequenceRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS,
+                 state_indices: np.ndarray | None = None):
+        self.request = request
+        self.backend = request.backend
+        self.job_rollouts = max(1, int(job_rollouts))
+        self.cap = request.samples if state_indices is None else min(request.samples, len(state_indices))
+        if self.cap < 1:
+            raise ValueError("a sequence plan needs at least one sample")
+        tower = request.tower
+        states = np.arange(self.cap) if state_indices is None else np.asarray(state_indices[: self.cap], dtype=np.int64)
+        true_states = sample_true_states(tower.poses, tower.sizes, request.sensor_noise, request.seed, states)
+        self.settings = dataclasses.replace(request.settings, record_final_poses=True)
+        root = Node((), None, None, tower.sizes, tower_support(tower), tower.poses.copy(),
+                    np.ones(self.cap, dtype=np.int8))
+        root.final = true_states
+        root.top = tops_of(true_states, tower.sizes)
+        self.root = root
+        self.nodes: dict[tuple, Node] = {(): root}
+        self._cands: dict[tuple, list[Candidate]] = {}
+        self.passes = self._pass_schedule()
+        self.simulated = 0
+        self.planned = 0
+        self.passes_done: list[dict[str, Any]] = []
+        self.best: Node | None = None  # of the last finished pass
+        self.best_partial: Node | None = None  # the best prefix seen, for a budget that ends before any pass
+        self.considered: dict[tuple, list[tuple[Node, int]]] = {}  # parent key -> (child, samples at its last look)
+        self.exhausted = False
+        self._partial_look = 0
+        self._jobs: dict[int, list[tuple[tuple, np.ndarray]]] = {}
+        self._next_key = 0
+        self._search = self._run()
+        self._answer: dict[str, Any] | None = None
+
+    # -- the protocol -------------------------------------------------------------------
+
+    def start(self) -> Step:
+        return self._advance()
+
+    def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
+        segments = self._jobs.pop(job.key, None)
+        if segments is None:
+            return Step()  # a duplicate
+        row = 0
+        for key, idx in segments:
+            node = self.nodes[key]
+            m = len(idx)
+            node.stood[idx] = np.where(outcomes.fell[row:row + m], 0, 1)
+            assert outcomes.final_poses is not None, "sequence jobs record final poses"
+            poses = outcomes.final_poses[row:row + m]
+            node.chunks.append((idx, poses))
+            assert node.top is not None and node.live is not None
+            node.top[idx] = tops_of(poses, node.sizes)
+            node.live[idx] = False
+            row += m
+        self.simulated += row
+        if self._jobs:
+            return Step()
+        return self._advance()
+
+    def progress(self) -> tuple[int, int]:
+        return self.simulated, max(self.planned, self.simulated)
+
+    def _advance(self) -> Step:
+        """Run the search to its next wave (or its end)."""
+        try:
+            wave = next(self._search)
+        except StopIteration:
+            from .presentation import sequence_answer
+
+            self._answer = sequence_answer(self)
+            return Step(answer=self._answer)
+        return Step(jobs=self._pack(wave))
+
+    def best_so_far(self) -> dict[str, Any]:
+        """The answer as it would be if the search stopped now (anytime)."""
+        from .presentation import sequence_answer
+
+        return self._answer if self._answer is not None else sequence_answer(self, stopped=True)
+
+    # -- nodes ---------------------------------------------------------------------------
+
+    def candidates(self, node: Node, block: int) -> list[Candidate]:
+        """Candidate poses of ``block`` on ``node``'s top block (the grid over its face, for each fitting yaw)."""
+        req = self.request
+        key = (node.depth > 0, tuple(node.sizes[node.support]), block)
+        if key not in self._cands:
+            q = node.nominal[node.support, 3:7]
+            hu, hv = face_half_extents(node.sizes[node.support], q)[:2]
+            self._cands[key] = candidates_for(req.blocks[block], hu, hv, req.grid, req.yaws)
+        return self._cands[key]
+
+    def allowed_blocks(self, node: Node) -> list[int]:
+        placed = set(node.blocks)
+        if self.request.order == "fixed":
+            return [node.depth] if node.depth < len(self.request.blocks) else []
+        return [b for b in range(len(self.request.blocks)) if b not in placed]
+
+    def child(self, node: Node, block: int, c: int) -> Node:
+        key = node.key + ((block, c),)
+        found = self.nodes.get(key)
+        if found is not None:
+            return found
+        cand = self.candidates(node, block)[c]
+        b = self.request.blocks[block]
+        size = np.array(b.size_m, dtype=float)
+        sizes = np.vstack([node.sizes, size[None]])
+        xy, yaw = commanded(node.nominal[None, node.support], node.sizes[node.support], cand)
+        nominal = drop_block(node.nominal[None], node.sizes, size, xy, yaw)[0]
+        made = Node(key, node, cand, sizes, len(sizes) - 1, nominal, np.full(self.cap, -1, dtype=np.int8),
+                    top=np.full(self.cap, np.nan), live=np.zeros(self.cap, dtype=bool))
+        self.nodes[key] = made
+        return made
+
+    def children(self, node: Node) -> list[Node]:
+        out = [self.child(node, b, c) for b in self.allowed_blocks(node) for c in range(len(self.candidates(node, b)))]
+        node.dead_end = not out and node.depth < self.request.steps
+        return out
+
+    def terminal(self, node: Node) -> bool:
+        req = self.request
+        if node.depth >= req.steps:
+            return True
+        if req.objective == "target":
+            assert req.target_height is not None
+            return float(tops_of(node.nominal[None], node.sizes)[0]) >= req.target_height - TARGET_TOLERANCE_M
+        return False
+
+    # -- estimates -----------------------------------------------------------------------
+
+    def alive(self, node: Node, n: int) -> int:
+        return int((node.stood[:n] == 1).sum())
+
+    def success(self, node: Node, n: int) -> np.ndarray:
+        """Per sample in [0, n): the objective's success indicator (complete, target) or achieved height."""
+        req = self.request
+        ok = node.stood[:n] == 1
+        if node.dead_end:
+            return np.zeros(n)
+        if req.objective == "height":
+            assert node.top is not None
+            return np.where(ok, np.nan_to_num(node.top[:n]), 0.0) if self.terminal(node) else ok * 1.0
+        if req.objective == "target" and self.terminal(node):
+            assert node.top is not None and req.target_height is not None
+            return (ok & (np.nan_to_num(node.top[:n]) >= req.target_height - TARGET_TOLERANCE_M)) * 1.0
+        return ok * 1.0
+
+    def value(self, node: Node, n: int) -> float:
+        """The objective's estimate on samples [0, n): P(complete), P(reach the target) or E[height].
+
+        A node not yet at the end of its sequence is valued by P(every step so far stood) (an optimistic value
+        for the probability objectives); under ``height`` by that probability times the nominal top, so taller
+        prefixes are preferred as the final height would be."""
+        s = self.success(node, n)
+        if self.request.objective == "height" and not self.terminal(node) and not node.dead_end:
+            return float(s.mean()) * float(tops_of(node.nominal[None], node.sizes)[0])
+        return float(s.mean())
+
+    def p_step(self, node: Node, n: int) -> float:
+        parent = node.parent
+        assert parent is not None
+        before = self.alive(parent, n)
+        return self.alive(node, n) / before if before else 0.0
+
+    def rank_key(self, node: Node, n: int) -> tuple:
+        """Sort key (ascending = better): per-step threshold met, objective value, P(steps so far), then the
+        candidate nearest its support's centre, then the lower indices (deterministic)."""
+        clears = node.parent is None or self.p_step(node, n) >= self.request.step_threshold
+        cand = node.candidate
+        centre = round(math.hypot(cand.u, cand.v), 9) if cand is not None else 0.0
+        return (not clears, -round(self.value(node, n), 12), -self.alive(node, n), centre, node.key)
+
+    def final_key(self, node: Node, n: int) -> tuple:
+        """Sort key of whole plans: objective value, P(every step stood), then the plan whose poses are nearest
+        their supports' centres in all, then the lower indices."""
+        centre = sum(math.hypot(s.candidate.u, s.candidate.v) for s in self._chain(node) if s.candidate is not None)
+        return (-round(self.value(node, n), 12), -self.alive(node, n), round(centre, 9), node.key)
+
+    # -- the search ------------------------------------------------------------------------
+
+    def _pass_schedule(self) -> list[tuple[int, int]]:
+        req = self.request
+        w, n = 1, min(self.cap, FIRST_PASS_SAMPLES)
+        out = []
+        while True:
+            out.append((w, n))
+            if w >= req.beam and n >= self.cap:
+                return out
+            w, n = min(req.beam, 2 * w), min(self.cap, 2 * n)
+
+    def _looks(self, n: int) -> list[int]:
+        looks = [min(n, FIRST_LOOK)]
+        while looks[-1] < n:
+            looks.append(min(n, 2 * looks[-1]))
+        return looks
+
+    def _need(self, nodes: list[Node], n: int) -> list[tuple[tuple, np.ndarray]]:
+        """The rollouts that would make every node known on samples [0, n); parent-dead samples are set to fell."""
+        wave = []
+        for node in nodes:
+            parent = node.parent
+            assert parent is not None
+            unknown = node.stood[:n] < 0
+            dead = unknown & (parent.stood[:n] == 0)
+            node.stood[:n][dead] = 0
+            todo = np.flatnonzero(unknown & ~dead)
+            if todo.size:
+                wave.append((node.key, todo))
+        return wave
+
+    def _wave(self, wave: list[tuple[tuple, np.ndarray]]) -> Iterator[list[tuple[tuple, np.ndarray]]]:
+        if not wave:
+            return
+        size = sum(len(idx) for _, idx in wave)
+        if self.simulated + size > self.request.budget:
+            self.exhausted = True
+            raise _OutOfBudget
+        yield wave
+
+    def _run(self) -> Iterator[list[tuple[tuple, np.ndarray]]]:
+        try:
+            for width, n in self.passes:
+                yield from self._one_pass(width, n)
+        except _OutOfBudget:
+            return
+
+    def _one_pass(self, width: int, n: int) -> Iterator[list[tuple[tuple, np.ndarray]]]:
+        forced = self._chain(self.best) if self.best is not None else []
+        beam = [self.root]
+        finished: list[Node] = []
+        considered: dict[tuple, list[tuple[Node, int]]] = {}
+        for depth in range(self.request.steps):
+            for parent in beam:
+                parent.consolidate()
+            kids: list[Node] = []
+            for parent in beam:
+                got = self.children(parent)
+                if parent.dead_end:
+                    finished.append(parent)
+                kids.extend(got)
+            if not kids:
+                break
+            keep = [forced[depth]] if depth < len(forced) and forced[depth] in kids else []
+            race = kids
+            looks = self._looks(n)
+            last_look: dict[tuple, int] = {}
+            for look in looks:
+                yield from self._wave(self._need(race, look))
+                for node in race:
+                    last_look[node.key] = look
+                race.sort(key=lambda node: self.rank_key(node, look))
+                if self.best is None:
+                    self._note_partial(race[0], look)
+                if look < n:
+                    count = max(width, math.ceil(len(race) * KEEP_FRACTION))
+                    race = race[:count] + [k for k in keep if k not in race[:count]]
+            chosen = self._diverse(race, width, n)
+            chosen += [k for k in keep if k not in chosen]
+            for node in kids:
+                considered.setdefault(node.parent.key, []).append((node, last_look.get(node.key, 0)))  # type: ignore[union-attr]
+            beam = []
+            for node in chosen:
+                (finished if self.terminal(node) else beam).append(node)
+            if not beam:
+                break
+        for parent in beam:  # the steps ran out (cannot happen: the last depth is terminal), kept for safety
+            finished.append(parent)
+        if not finished:
+            return
+        finished.sort(key=lambda node: self.final_key(node, n))
+        self.best = finished[0]
+        self.considered = considered
+        self.passes_done.append({"beam": width, "samples": n, "rollouts_simulated": self.simulated,
+                                 "value": self.value(self.best, n)})
+
+    def _diverse(self, race: list[Node], width: int, n: int) -> list[Node]:
+        """The next beam from ranked children: the best of each distinct block order first, then by rank."""
+        chosen: list[Node] = []
+        orders: set[tuple[int, ...]] = set()
+        for node in race:
+            if len(chosen) >= width:
+                break
+            if node.blocks not in orders:
+                chosen.append(node)
+                orders.add(node.blocks)
+        for node in race:
+            if len(chosen) >= width:
+                break
+            if node not in chosen:
+                chosen.append(node)
+        return sorted(chosen, key=lambda node: self.rank_key(node, n))
+
+    def _note_partial(self, node: Node, look: int) -> None:
+        cur = self.best_partial
+        if cur is None or node.depth >= cur.depth:
+            self.best_partial = node
+            self._partial_look = look
+
+    @staticmethod
+    def _chain(node: Node | None) -> list[Node]:
+        out = []
+        while node is not None and node.parent is not None:
+            out.append(node)
+            node = node.parent
+        return out[::-1]
+
+    # -- jobs ------------------------------------------------------------------------------
+
+    def _pack(self, wave: list[tuple[tuple, np.ndarray]]) -> list[RolloutJob]:
+        """A wave's (node, samples) into jobs of one scene each, at most ``job_rollouts`` rollouts."""
+        by_scene: dict[tuple[int, ...], list[tuple[tuple, np.ndarray]]] = {}
+        for key, idx in wave:
+            by_scene.setdefault(self.nodes[key].blocks, []).append((key, idx))
+        jobs = []
+        for blocks, segments in by_scene.items():
+            scene = scene_for(self.request.tower, [self.request.blocks[b] for b in blocks])
+            current: list[tuple[tuple, np.ndarray]] = []
+            size = 0
+
+            def flush() -> None:
+                nonlocal current, size
+                if not current:
+                    return
+                poses = np.concatenate([self._initial(key, idx) for key, idx in current])
+                jobs.append(RolloutJob(self._next_key, scene, poses, self.settings, tag=("sequence", len(current))))
+                self._jobs[self._next_key] = list(current)
+                self._next_key += 1
+                self.planned += size
+                current, size = [], 0
+
+            for key, idx in segments:
+                lo = 0
+                while lo < len(idx):
+                    take = min(len(idx) - lo, self.job_rollouts - size)
+                    part = idx[lo:lo + take]
+                    current.append((key, part))
+                    self.nodes[key].live[part] = True  # type: ignore[index]
+                    size += take
+                    lo += take
+                    if size >= self.job_rollouts:
+                        flush()
+            flush()
+        return jobs
+
+    def _initial(self, key: tuple, idx: np.ndarray) -> np.ndarray:
+        node = self.nodes[key]
+        parent = node.parent
+        assert parent is not None and node.candidate is not None
+        block = self.request.blocks[key[-1][0]]
+        return step_initial_poses(self.request, parent.depth, parent.worlds(idx), parent.sizes, parent.support,
+                                  block, node.candidate, idx)
+
+
+def nominal_top(node: Node) -> float:
+    return float(np.max(node.nominal[:, 2] + geometry.half_height(node.sizes, node.nominal[:, 3:7])))
