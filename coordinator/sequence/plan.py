@@ -278,10 +278,12 @@ class SequencePlan:
         return (not clears, -round(self.value(node, n), 12), -self.alive(node, n), centre, node.key)
 
     def final_key(self, node: Node, n: int) -> tuple:
-        """Sort key of whole plans: objective value, P(every step stood), then the plan whose poses are nearest
+        """Sort key of whole plans: objective value, P(every step stood), (for a target) fewer steps, then the plan
+        whose poses are nearest
         their supports' centres in all, then the lower indices."""
         centre = sum(math.hypot(s.candidate.u, s.candidate.v) for s in self._chain(node) if s.candidate is not None)
-        return (-round(self.value(node, n), 12), -self.alive(node, n), round(centre, 9), node.key)
+        shorter = node.depth if self.request.objective == "target" else 0  # the target in fewer steps
+        return (-round(self.value(node, n), 12), -self.alive(node, n), shorter, round(centre, 9), node.key)
 
     # -- the search ------------------------------------------------------------------------
 

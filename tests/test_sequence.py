@@ -1,0 +1,199 @@
+"""The sequence query (coordinator/sequence/): look-ahead over which block next and where."""
+
+from __future__ import annotations
+
+import json
+import random
+
+import numpy as np
+import pytest
+
+from stackcause.backends import create_backend
+from stackcause.errors import InvalidInput, LimitExceeded
+from stackcause.noise import ActuationNoise
+from stackcause.tower import parse_block, parse_tower
+
+from coordinator.local import run_plan
+from coordinator.placement import PlacementPlan, parse_placement
+from coordinator.requests import Limits
+from coordinator.sequence import SequencePlan, make_sequence_plan, parse_sequence
+from coordinator.sequence.model import MAX_HORIZON, actuation_stream
+
+from .towers import column
+
+NOISE = {"sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
+         "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
+SLAB = {"blocks": [{"name": "slab", "size": [0.12, 0.12, 0.02], "mass": 0.5, "position": [0, 0, 0.01]}]}
+SMALL = {"name": "small", "size": [0.04, 0.04, 0.04], "mass": 0.1}
+WIDE = {"name": "wide", "size": [0.10, 0.10, 0.02], "mass": 0.4}
+CUBE = {"size": [0.05, 0.05, 0.05], "mass": 0.1}
+
+
+@pytest.fixture(scope="module")
+def mujoco():
+    with create_backend("mujoco") as be:
+        yield be
+
+
+def seq_request(tower, blocks, **kw):
+    return {"tower": tower if isinstance(tower, dict) else tower.to_dict(), "blocks": blocks, "seed": 5, **NOISE, **kw}
+
+
+def plan_for(req, **kw):
+    return make_sequence_plan(parse_sequence(req, Limits()), **kw)
+
+
+def run_shuffled(plan, backend, seed):
+    """Drive a plan feeding results back in a random order, several jobs in flight."""
+    rng = random.Random(seed)
+    pending = []
+    step = plan.start()
+    while True:
+        pending.extend(step.jobs)
+        pending.extend(job for job, _ in step.settled)
+        if step.answer is not None:
+            return {**step.answer, "backend": backend.name}
+        job = pending.pop(rng.randrange(len(pending)))
+        step = plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings))
+
+
+def test_free_order_puts_the_wide_block_lowest_where_greedy_is_painted_into_a_corner(mujoco):
+    """Greedy (the paper's: the best pose for the block in hand, blocks as they come) places the small block, and
+    then the wide one has no face to rest on; the planner, free to order, puts the wide block first."""
+    tower = parse_tower(SLAB)
+    first = run_plan(PlacementPlan(parse_placement({"tower": SLAB, "block": SMALL, "grid": 3,
+                                                    "samples_per_candidate": 20, **NOISE}, Limits())), mujoco)
+    assert first["p_stable"] >= 0.9
+    ch = first["chosen"]
+    after = tower.with_block(parse_block({**SMALL, "position": [ch["x"], ch["y"], ch["z"]]}))
+    with pytest.raises(InvalidInput) as err:
+        parse_placement({"tower": after.to_dict(), "block": WIDE, **NOISE}, Limits())
+    assert err.value.field == "block.size"
+
+    answer = run_plan(plan_for(seq_request(SLAB, [SMALL, WIDE], order="free", budget=2000)), mujoco)
+    assert [s["block"] for s in answer["plan"]] == ["wide", "small"]
+    assert answer["execute"]["block"] == "wide"
+    assert answer["complete"] and answer["p_complete"] >= 0.9
+    # the alternatives of the first step include the small block, considered and not chosen
+    alts = answer["plan"][0]["alternatives"]
+    assert any(a["block"] == "small" for a in alts) and sum(a["chosen"] for a in alts) == 1
+    # in a fixed order the same blocks are refused up front, naming the block and the face it would rest on
+    with pytest.raises(InvalidInput) as err:
+        parse_sequence(seq_request(SLAB, [SMALL, WIDE]), Limits())
+    assert err.value.field == "blocks[1].size" and err.value.details["limit"] == [pytest.approx(0.04)] * 2
+
+
+def test_later_steps_start_from_the_engines_outcome_with_common_random_numbers(mujoco):
+    req = parse_sequence(seq_request(column([0.0, 0.006]), [CUBE, CUBE], budget=600, beam=2, samples=16,
+                                     given_standing=False), Limits())
+    plan = SequencePlan(req)
+    run_plan(plan, mujoco)
+    depth2 = [n for n in plan.nodes.values() if n.depth == 2 and (n.stood[:4] >= 0).all()]
+    node = depth2[0].parent
+    assert (node.stood[:4] == 1).all()
+    kids = [n for n in depth2 if n.parent is node]
+    assert len(kids) >= 2
+    idx = np.arange(4)
+    a, b = (plan._initial(k.key, idx) for k in kids[:2])
+    # the world under the second block is the first step's outcome as the engine left it, not the nominal tower
+    node.consolidate()
+    assert np.array_equal(a[:, :3], node.final[idx]) and np.array_equal(b[:, :3], node.final[idx])
+    assert not np.allclose(a[:, 2, :2], node.nominal[2, :2])
+    # sample k of both candidates has the same re-observation and actuation draws: the two new blocks differ
+    # by exactly the candidates' offset along the (shared) seen support frame
+    offset = a[:, 3, :2] - b[:, 3, :2]
+    assert np.allclose(offset, offset[0], atol=1e-9)  # up to the support's own (engine-settled) yaw
+    wa = ActuationNoise(0.003, 0.003).draw(req.seed, actuation_stream(1), idx, 1)[:, 0, :2]
+    assert np.ptp(wa[:, 0]) > 1e-4  # the draws do vary over samples; the offset above does not
+
+
+def test_answer_does_not_depend_on_arrival_order_or_job_size(mujoco):
+    req = seq_request(column([0.0, 0.008]), [CUBE, {**CUBE, "mass": 0.3}], order="free", budget=900, samples=16)
+    reference = run_plan(plan_for(req), mujoco)
+    for seed, job_rollouts in ((1, 7), (2, 40)):
+        assert run_shuffled(plan_for(req, job_rollouts=job_rollouts), mujoco, seed) == reference
+
+
+def test_budget_is_honoured_and_more_budget_searches_further(mujoco):
+    req = seq_request(column([0.0, 0.01]), [CUBE, CUBE, CUBE], given_standing=False)
+    answers = {b: run_plan(plan_for({**req, "budget": b}), mujoco) for b in (60, 300, 4000)}
+    for budget, answer in answers.items():
+        assert answer["search"]["rollouts_search"] <= budget
+        assert answer["execute"] is not None  # an answer at any budget: the best so far
+    small, mid, big = answers[60], answers[300], answers[4000]
+    assert small["search"]["budget_exhausted"] and not small["complete"] and "budget" in small["reason"]
+    assert len(mid["search"]["passes"]) >= 1 and mid["complete"]
+    assert len(big["search"]["passes"]) > len(mid["search"]["passes"])
+    assert not big["search"]["budget_exhausted"]
+    assert big["samples"] > mid["samples"]
+
+
+def test_target_height_and_expected_height_choose_the_tall_block(mujoco):
+    short = {"name": "short", "size": [0.05, 0.05, 0.02], "mass": 0.05}
+    tall = {"name": "tall", "size": [0.05, 0.05, 0.06], "mass": 0.15}
+    tower = column([0.0])
+    target = seq_request(tower, [short, dict(short, name="short2"), tall], order="free", target_height=0.11,
+                         budget=1500, samples=16)
+    answer = run_plan(plan_for(target), mujoco)
+    assert answer["objective"] == "target" and [s["block"] for s in answer["plan"]] == ["tall"]
+    assert answer["p_target"] >= 0.9 and answer["complete"]
+    height = seq_request(tower, [short, tall], order="free", objective="height", horizon=1, budget=600, samples=16)
+    answer = run_plan(plan_for(height), mujoco)
+    assert answer["plan"][0]["block"] == "tall" and answer["expected_height"] > 0.10
+
+
+def test_a_step_under_the_threshold_is_said(mujoco):
+    # the top block is already near its static limit: every step on it is risky
+    req = seq_request(column([0.0, 0.023]), [CUBE], step_threshold=0.999, budget=600, samples=32)
+    answer = run_plan(plan_for(req), mujoco)
+    step = answer["plan"][0]
+    assert step["p_step"] < 0.999 and not step["clears_threshold"] and "threshold" in answer["note"]
+
+
+@pytest.mark.parametrize("changes, error, field, limit", [
+    ({"blocks": []}, InvalidInput, "blocks", 1),
+    ({"blocks": [CUBE] * 9}, LimitExceeded, "blocks", 8),
+    ({"horizon": MAX_HORIZON + 1}, LimitExceeded, "horizon", MAX_HORIZON),
+    ({"budget": 3}, InvalidInput, "budget", 36),
+    ({"blocks": [{"size": [0.2, 0.2, 0.02], "mass": 0.3}]}, InvalidInput, "blocks[0].size", [0.05, 0.05]),
+    ({"order": "any"}, InvalidInput, "order", None),
+    ({"objective": "target"}, InvalidInput, "target_height", None),
+    ({"target_height": 5.0}, InvalidInput, "target_height", pytest.approx(0.2)),
+    ({"blocks": [{"size": [0.05, 0.05], "mass": 0.1}]}, InvalidInput, "blocks[0].size", None),
+])
+def test_bad_input_names_the_field_and_the_limit(changes, error, field, limit):
+    req = {**seq_request(column([0.0, 0.0]), [CUBE, CUBE]), **changes}
+    with pytest.raises(error) as err:
+        parse_sequence(req, Limits())
+    assert err.value.field == field
+    if limit is not None:
+        assert err.value.details["limit"] == limit
+
+
+def test_free_order_needs_a_block_that_fits_the_top():
+    req = seq_request(column([0.0]), [{"size": [0.08, 0.08, 0.02], "mass": 0.1}] * 2, order="free")
+    with pytest.raises(InvalidInput) as err:
+        parse_sequence(req, Limits())
+    assert err.value.field == "blocks" and "no sequence can start" in err.value.message
+
+
+@pytest.mark.farm
+def test_farm_one_and_two_workers_give_the_identical_answer_and_bad_input_is_answered():
+    from stackcause import Client
+    from stackcause.coordinator.embedded import EmbeddedFarm
+
+    req = seq_request(column([0.0, 0.006]), [CUBE, {**CUBE, "mass": 0.2}], order="free", budget=700, samples=16)
+    answers = []
+    for workers in (1, 2):
+        with EmbeddedFarm(workers=workers, backend="mujoco") as farm, Client(farm.endpoint, timeout_s=120) as client:
+            if workers == 2:
+                with pytest.raises(LimitExceeded) as err:
+                    client.sequence(column([0.0]).to_dict(), [CUBE], horizon=MAX_HORIZON + 1)
+                assert err.value.field == "horizon" and err.value.details["limit"] == MAX_HORIZON
+            answer = client.query("sequence", req)
+        answer.pop("elapsed_s", None)
+        answer.pop("query_id", None)
+        answers.append(answer)
+    assert answers[0] == answers[1]
+    assert answers[0]["search"]["rollouts_search"] <= 700
+    assert json.dumps(answers[0])
