@@ -197,3 +197,14 @@ def test_farm_one_and_two_workers_give_the_identical_answer_and_bad_input_is_ans
     assert answers[0] == answers[1]
     assert answers[0]["search"]["rollouts_search"] <= 700
     assert json.dumps(answers[0])
+
+
+def test_stopped_early_the_best_plan_so_far_is_returned(mujoco):
+    from coordinator.sequence import run_anytime
+
+    req = seq_request(column([0.0, 0.01]), [CUBE, CUBE, CUBE], budget=4000, samples=32)
+    full = run_anytime(plan_for(req), mujoco)
+    stopped = run_anytime(plan_for(req), mujoco, should_stop=lambda done: done >= 700)
+    assert stopped["search"]["stopped"] and not full["search"]["stopped"]
+    assert stopped["search"]["rollouts_search"] < full["search"]["rollouts_search"]
+    assert stopped["execute"] is not None and len(stopped["plan"]) >= 1

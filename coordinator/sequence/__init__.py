@@ -42,3 +42,43 @@ def sequence_cost(req: SequenceRequest) -> Any:
         parts.append((1 if req.sensor_noise.is_zero else EVIDENCE_DRAWS_FACTOR * req.samples, req.tower.n_blocks))
     tables = req.budget * bodies * POSE_BYTES * 2  # every simulated outcome's final poses, and consolidated parents
     return _cost(parts, req.settings, tables, "budget")
+
+
+def search_of(plan: Any) -> SequencePlan | None:
+    """The :class:`SequencePlan` inside a built plan (through the conditioning, certifying and evidence
+    wrappers), or None while the evidence is still being gathered."""
+    seen = 0
+    while not isinstance(plan, SequencePlan) and plan is not None and seen < 8:
+        plan = getattr(plan, "inner", None) if isinstance(plan, GivenStanding) else getattr(plan, "plan", None)
+        seen += 1
+    return plan if isinstance(plan, SequencePlan) else None
+
+
+def run_anytime(plan: Any, backend: Any, should_stop: Any = None) -> dict[str, Any]:
+    """Run a sequence plan in this process (as :func:`coordinator.local.run_plan`), but stop when
+    ``should_stop(rollouts_done)`` says so and return the best plan found so far (``search.stopped``).
+
+    Stopping at a wave boundary is deterministic in the rollouts done; stopping on wall time is not."""
+    import collections
+
+    queue: collections.deque = collections.deque()
+    done = 0
+
+    def take(step: Any) -> dict[str, Any] | None:
+        queue.extend((job, None) for job in step.jobs)
+        queue.extend(step.settled)
+        return step.answer
+
+    answer = take(plan.start())
+    while answer is None:
+        search = search_of(plan)
+        if should_stop is not None and search is not None and search.best_partial is not None and should_stop(done):
+            answer = search.best_so_far()
+            break
+        job, known = queue.popleft()
+        outcomes = known if known is not None else backend.simulate(job.scene, job.poses, job.settings)
+        done += len(outcomes)
+        answer = take(plan.on_result(job, outcomes))
+    answer = dict(answer)
+    answer.setdefault("backend", backend.name)
+    return answer

@@ -283,6 +283,20 @@ def check_resting(req: SequenceRequest) -> None:
                     field=f"blocks[{k}].size", limit=[2 * widest[0], 2 * widest[1]])
 
 
+def can_stack(blocks: list[Block], hu: float, hv: float, yaws: tuple[float, ...]) -> bool:
+    """Whether ``blocks`` can all be stacked, one on the other, on a face of half extents (hu, hv).
+
+    A block fits on another only if its footprint is no larger along both face axes, so any stack that fits has
+    non-increasing footprint areas: the blocks sorted by area (largest first) is the only order to check (blocks
+    of equal area can only stand on each other if they are congruent, when their order does not matter)."""
+    face = (hu, hv)
+    for b in sorted(blocks, key=lambda b: -b.size_m[0] * b.size_m[1]):
+        if not any(fits(b, face[0], face[1], y) for y in yaws):
+            return False
+        face = (b.size_m[0] / 2, b.size_m[1] / 2)
+    return True
+
+
 def first_round_rollouts(req: SequenceRequest) -> int:
     """Rollouts of the first elimination round of the first step: the least budget that buys any answer."""
     tower = req.tower

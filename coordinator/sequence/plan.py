@@ -42,6 +42,7 @@ from .model import (
     TARGET_TOLERANCE_M,
     Candidate,
     SequenceRequest,
+    can_stack,
     candidates_for,
     commanded,
     drop_block,
@@ -220,7 +221,17 @@ class SequencePlan:
         return made
 
     def children(self, node: Node) -> list[Node]:
-        out = [self.child(node, b, c) for b in self.allowed_blocks(node) for c in range(len(self.candidates(node, b)))]
+        """The (block, candidate) children of a node; in a free order, a block after which the blocks left could
+        not all be stacked is not tried (:func:`can_stack`: no rollout can rescue such a prefix)."""
+        out = []
+        for b in self.allowed_blocks(node):
+            if self.request.order == "free":
+                rest = [self.request.blocks[k] for k in range(len(self.request.blocks))
+                        if k != b and k not in node.blocks]
+                face = face_half_extents(np.array(self.request.blocks[b].size_m), np.array([0.0, 0.0, 0.0, 1.0]))
+                if not can_stack(rest, face[0], face[1], self.request.yaws):
+                    continue
+            out.extend(self.child(node, b, c) for c in range(len(self.candidates(node, b))))
         node.dead_end = not out and node.depth < self.request.steps
         return out
 
