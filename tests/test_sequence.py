@@ -74,9 +74,11 @@ def test_free_order_puts_the_wide_block_lowest_where_greedy_is_painted_into_a_co
     assert [s["block"] for s in answer["plan"]] == ["wide", "small"]
     assert answer["execute"]["block"] == "wide"
     assert answer["complete"] and answer["p_complete"] >= 0.9
-    # the alternatives of the first step include the small block, considered and not chosen
+    # the small block first is ruled out (the wide one could then rest on nothing); the chosen pose is one of
+    # the alternatives considered
+    assert answer["plan"][0]["ruled_out"] == ["small"]
     alts = answer["plan"][0]["alternatives"]
-    assert any(a["block"] == "small" for a in alts) and sum(a["chosen"] for a in alts) == 1
+    assert all(a["block"] == "wide" for a in alts) and sum(a["chosen"] for a in alts) == 1
     # in a fixed order the same blocks are refused up front, naming the block and the face it would rest on
     with pytest.raises(InvalidInput) as err:
         parse_sequence(seq_request(SLAB, [SMALL, WIDE]), Limits())

@@ -299,12 +299,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--greedy-samples", type=int, default=40)
     p.add_argument("--greedy-grid", type=int, default=5)
+    p.add_argument("--sensor-sigma", type=float, default=0.002)
+    p.add_argument("--actuation-sigma", type=float, default=0.003)
+    p.add_argument("--planner-samples", type=int, default=32)
     p.add_argument("--methods", nargs="+", default=list(TaskConfig.methods))
     p.add_argument("--json", type=str, default=None, metavar="FILE")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
     cfg = TaskConfig(episodes=args.episodes, min_blocks=args.min_blocks, max_blocks=args.max_blocks, order=args.order,
                      seed=args.seed, greedy_samples=args.greedy_samples, greedy_grid=args.greedy_grid,
+                     sensor_sigma_m=args.sensor_sigma, actuation_sigma_m=args.actuation_sigma,
+                     planner_samples=args.planner_samples,
                      methods=tuple(args.methods))
     log = (lambda line: print(line, file=sys.stderr, flush=True)) if args.verbose else None
     t0 = time.perf_counter()

@@ -134,6 +134,7 @@ class SequencePlan:
         self.best_partial: Node | None = None  # the best prefix seen, for a budget that ends before any pass
         self.considered: dict[tuple, list[tuple[Node, int]]] = {}  # parent key -> (child, samples at its last look)
         self.exhausted = False
+        self.ruled_out: dict[tuple, set[int]] = {}  # parent key -> blocks after which the rest cannot be stacked
         self._partial_look = 0
         self._jobs: dict[int, list[tuple[tuple, np.ndarray]]] = {}
         self._next_key = 0
@@ -230,6 +231,7 @@ class SequencePlan:
                         if k != b and k not in node.blocks]
                 face = face_half_extents(np.array(self.request.blocks[b].size_m), np.array([0.0, 0.0, 0.0, 1.0]))
                 if not can_stack(rest, face[0], face[1], self.request.yaws):
+                    self.ruled_out.setdefault(node.key, set()).add(b)
                     continue
             out.extend(self.child(node, b, c) for c in range(len(self.candidates(node, b))))
         node.dead_end = not out and node.depth < self.request.steps

@@ -57,6 +57,7 @@ def _step_dict(plan: "SequencePlan", node: "Node", n: int) -> dict[str, Any]:
         "clears_threshold": p_step >= req.step_threshold,
         "alternatives": alternatives,
         "candidates_considered": len(plan.considered.get(parent.key, [])),
+        "ruled_out": sorted(req.blocks[k].name for k in plan.ruled_out.get(parent.key, ())),
     }
 
 
@@ -145,7 +146,9 @@ def format_sequence(answer: dict[str, Any]) -> str:
         lines.append(f"  {'EXECUTE ' if s['step'] == 0 else '        '}step {s['step'] + 1}: {s['block']!r} on "
                      f"{s['support']!r} at x = {s['x'] * 100:+.2f} cm, y = {s['y'] * 100:+.2f} cm, "
                      f"yaw = {s['yaw']:+.3f} rad, z = {s['z'] * 100:.2f} cm; P(step) = {s['p_step']:.3f}, "
-                     f"P(so far) = {s['p_so_far']:.3f} ({s['candidates_considered']} alternatives considered)")
+                     f"P(so far) = {s['p_so_far']:.3f} ({s['candidates_considered']} alternatives considered"
+                     + (f"; {', '.join(s['ruled_out'])} ruled out: the rest could not be stacked after it"
+                        if s.get("ruled_out") else "") + ")")
     if answer.get("reason"):
         lines.append(f"  {answer['reason']}")
     if answer.get("note"):
