@@ -8,8 +8,8 @@ the same query plans the farm runs):
 
 - ``greedy``: the paper's rule, one block at a time in the listed order: the placement query's centroid of the
   candidates that clear the threshold (coordinator/placement.py);
-- ``greedy-widest``: the same, but the blocks taken widest footprint first (then heaviest): the obvious order
-  heuristic, for the free-order task;
+- ``greedy-widest``: the same, but in the free-order task the blocks are taken widest footprint first (then
+  heaviest): the obvious order heuristic (in the fixed-order task it is the greedy);
 - ``planner``: the sequence query (this package) with the blocks left; the first step of its plan is executed,
   then it is asked again (receding horizon). At equal rollouts its budget per decision is the greedy's mean
   rollouts per decision in the same run; at equal wall time (``planner-wall``) it is stopped, with its best plan
@@ -155,7 +155,7 @@ def run_episode(cfg: TaskConfig, ep: Episode, method: str, model: Any, world_eng
     blocks_world = list(ep.tower.blocks)
     world = ep.tower.poses.copy()
     left = list(ep.blocks)
-    if method == "greedy-widest":
+    if method == "greedy-widest" and cfg.order == "free":  # a fixed order is kept as listed
         left.sort(key=lambda b: (-b["size"][0] * b["size"][1], -b["mass"]))
     decisions = []
     failure = None
