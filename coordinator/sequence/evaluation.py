@@ -288,6 +288,35 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def counterweight_case(model_name: str, seed: int, offset_m: float = 0.023, heavy_kg: float = 0.09) -> dict[str, Any]:
+    """A constructed case for pose look-ahead: a light 2 cm block, then a dense 2 cm block, on a top block
+    ``offset_m`` off its support (5 cm cubes). Greedy: each block's centroid pose, one after the other (its
+    P(complete) estimated as the product of the two steps' P(stands) on the model); planner: the sequence
+    query's P(complete) on the same model. Both at 2 mm / 3 mm noise."""
+    from stackcause.tower import parse_block, parse_tower
+
+    noise = {"sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
+             "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
+    tower = {"blocks": [{"name": "b0", "size": [0.05, 0.05, 0.05], "mass": 0.1, "position": [0, 0, 0.025]},
+                        {"name": "t", "size": [0.05, 0.05, 0.05], "mass": 0.05, "position": [offset_m, 0, 0.075]}]}
+    light = {"name": "L", "size": [0.02, 0.02, 0.02], "mass": 0.005}
+    heavy = {"name": "H", "size": [0.02, 0.02, 0.02], "mass": heavy_kg}
+    with create_backend(model_name) as be:
+        first = run_plan(PLANNERS["placement"]({"tower": tower, "block": light, "grid": 5, "samples_per_candidate": 60,
+                                                "seed": seed, **noise}, Limits(), 25), be)
+        ch = first["chosen"]
+        after = parse_tower(tower, check_physics=False).with_block(parse_block({**light, "position": [ch["x"], ch["y"], ch["z"]]}))
+        second = run_plan(PLANNERS["placement"]({"tower": after.to_dict(), "block": heavy, "grid": 5,
+                                                 "samples_per_candidate": 60, "seed": seed, **noise}, Limits(), 25), be)
+        plan = run_plan(PLANNERS["sequence"]({"tower": tower, "blocks": [light, heavy], "grid": 5, "samples": 64,
+                                              "budget": 6000, "seed": seed, **noise}, Limits(), 25), be)
+    return {"greedy_x": [ch["x"], second["chosen"]["x"]],
+            "greedy_p": [ch["p_stable"], second["chosen"]["p_stable"]],
+            "greedy_p_complete": ch["p_stable"] * second["chosen"]["p_stable"],
+            "planner_x": [s["x"] for s in plan["plan"]], "planner_p_complete": plan["p_complete"],
+            "planner_rollouts": plan["search"]["rollouts_search"]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m coordinator.sequence.evaluation", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="mujoco")
@@ -305,7 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", default=list(TaskConfig.methods))
     p.add_argument("--json", type=str, default=None, metavar="FILE")
     p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--counterweight", action="store_true", help="only the constructed counterweight case")
     args = p.parse_args(argv)
+    if args.counterweight:
+        print(json.dumps(counterweight_case(args.model, args.seed)))
+        return 0
     cfg = TaskConfig(episodes=args.episodes, min_blocks=args.min_blocks, max_blocks=args.max_blocks, order=args.order,
                      seed=args.seed, greedy_samples=args.greedy_samples, greedy_grid=args.greedy_grid,
                      sensor_sigma_m=args.sensor_sigma, actuation_sigma_m=args.actuation_sigma,
