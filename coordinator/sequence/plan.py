@@ -32,7 +32,6 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from stackcause import geometry
 from stackcause.noise import sample_true_states
 from stackcause.physics import RolloutOutcomes
 
@@ -471,7 +470,3 @@ class SequencePlan:
         block = self.request.blocks[key[-1][0]]
         return step_initial_poses(self.request, parent.depth, parent.worlds(idx), parent.sizes, parent.support,
                                   block, node.candidate, idx)
-
-
-def nominal_top(node: Node) -> float:
-    return float(np.max(node.nominal[:, 2] + geometry.half_height(node.sizes, node.nominal[:, 3:7])))
