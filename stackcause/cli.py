@@ -789,11 +789,11 @@ def cmd_examples(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    """The sequential stacking task against a world backend; see coordinator/evaluation.py."""
+    """The sequential stacking task against a world backend; see evaluation/ (stackcause.evaluation)."""
     import dataclasses
     import math
 
-    from stackcause.coordinator import evaluation as ev
+    from stackcause import evaluation as ev
 
     from .backends import create_backend
 

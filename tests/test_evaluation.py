@@ -1,4 +1,4 @@
-"""Evaluation (coordinator/evaluation.py): metrics on hand-made records, the episode draws, and small real runs.
+"""Evaluation (evaluation/, stackcause.evaluation): metrics on hand-made records, the episode draws, and small real runs.
 
 The runs use the real embedded farm for the model and a real in-process engine for the world, with a
 handful of episodes, 2 x 2 grids and caps of 10 so the file stays short.
@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from stackcause.coordinator import evaluation as ev
+from stackcause import evaluation as ev
 from stackcause.coordinator.embedded import EmbeddedFarm
 from stackcause import equilibrium, stats
 from stackcause.backends import create_backend

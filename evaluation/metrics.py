@@ -1,0 +1,121 @@
+"""Metrics of the evaluation's records (pure): accuracy, Brier, calibration, Wilson intervals, paired sign tests."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from stackcause import stats
+
+from .model import CALIBRATION_BINS
+
+def brier_score(p: Sequence[float], stood: Sequence[bool]) -> float:
+    p_arr, y = np.asarray(p, dtype=float), np.asarray(stood, dtype=float)
+    return float(np.mean((p_arr - y) ** 2)) if len(p_arr) else float("nan")
+
+
+def accuracy(p: Sequence[float], stood: Sequence[bool]) -> float:
+    """Share of steps where "stands iff P >= 0.5" matched what happened."""
+    p_arr, y = np.asarray(p, dtype=float), np.asarray(stood, dtype=bool)
+    return float(np.mean((p_arr >= 0.5) == y)) if len(p_arr) else float("nan")
+
+
+def calibration(p: Sequence[float], stood: Sequence[bool], bins: int = CALIBRATION_BINS) -> list[dict[str, Any]]:
+    """Equal-width bins of P over [0, 1] (the last one closed): count, mean P, observed frequency of standing."""
+    p_arr, y = np.asarray(p, dtype=float), np.asarray(stood, dtype=float)
+    which = np.minimum((p_arr * bins).astype(int), bins - 1)
+    out = []
+    for b in range(bins):
+        sel = which == b
+        n = int(sel.sum())
+        out.append({
+            "lo": b / bins, "hi": (b + 1) / bins, "count": n,
+            "mean_p": float(p_arr[sel].mean()) if n else None,
+            "stood_rate": float(y[sel].mean()) if n else None,
+        })
+    return out
+
+
+def metrics(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Metrics of one strategy's episode records (see :func:`run_episode`)."""
+    steps = [s for ep in episodes for s in ep["steps"]]
+    p = [s["p_stable"] for s in steps]
+    y = [s["stood"] for s in steps]
+    rollouts = [s["rollouts"] for s in steps]
+    times = [s["decision_s"] for s in steps]
+    completed = sum(bool(ep["completed"]) for ep in episodes)
+    right = sum((pi >= 0.5) == bool(yi) for pi, yi in zip(p, y))
+    return {
+        "episodes": len(episodes),
+        "placements": len(steps),
+        "task_success": float(np.mean([ep["completed"] for ep in episodes])) if episodes else float("nan"),
+        "task_success_ci": list(stats.wilson_interval(completed, len(episodes))),
+        "placement_success": float(np.mean(y)) if y else float("nan"),
+        "placement_success_ci": list(stats.wilson_interval(int(sum(map(bool, y))), len(y))),
+        "accuracy": accuracy(p, y),
+        "accuracy_ci": list(stats.wilson_interval(right, len(y))),
+        "brier": brier_score(p, y),
+        "mean_p": float(np.mean(p)) if p else float("nan"),
+        "calibration": calibration(p, y),
+        "rollouts": int(sum(rollouts)),
+        "rollouts_per_decision": float(np.mean(rollouts)) if rollouts else float("nan"),
+        "seconds_per_decision": float(np.mean(times)) if times else float("nan"),
+    }
+
+
+def prediction_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stability prediction: the model's P(stands) and the static rule on the observation against the world."""
+    p = [r["p_stable"] for r in records]
+    y = [r["stood"] for r in records]
+    rule = [1.0 if r["static_rule_stands"] else 0.0 for r in records]
+    model_right = [(pi >= 0.5) == bool(yi) for pi, yi in zip(p, y)]
+    rule_right = [(ri >= 0.5) == bool(yi) for ri, yi in zip(rule, y)]
+    wins = sum(a and not b for a, b in zip(model_right, rule_right))
+    losses = sum(b and not a for a, b in zip(model_right, rule_right))
+    rollouts = [r["rollouts"] for r in records]
+    return {
+        "towers": len(records),
+        "stood": int(sum(map(bool, y))),
+        "accuracy": accuracy(p, y),
+        "accuracy_ci": list(stats.wilson_interval(int(sum(model_right)), len(y))),
+        "brier": brier_score(p, y),
+        "mean_p": float(np.mean(p)) if p else float("nan"),
+        "calibration": calibration(p, y),
+        "static_rule_accuracy": accuracy(rule, y),
+        "static_rule_accuracy_ci": list(stats.wilson_interval(int(sum(rule_right)), len(y))),
+        "static_rule_brier": brier_score(rule, y),
+        "model_vs_static_rule": {"only_model_right": wins, "only_rule_right": losses,
+                                 "p_value": sign_test_p(wins, losses)},
+        "rollouts_per_prediction": float(np.mean(rollouts)) if rollouts else float("nan"),
+        "seconds_per_prediction": float(np.mean([r["decision_s"] for r in records])) if records else float("nan"),
+    }
+
+
+def sign_test_p(wins: int, losses: int) -> float:
+    """Exact two-sided sign test (McNemar's exact test) of wins against losses, ties dropped."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    k = min(wins, losses)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return float(min(1.0, 2 * tail))
+
+
+def paired_comparison(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Task success of strategy a against b on the same episodes: episodes only a completed (wins), only b
+    completed (losses), and the exact sign test's two-sided p-value of that split."""
+    done_b = {ep["episode"]: bool(ep["completed"]) for ep in b}
+    pairs = [(bool(ep["completed"]), done_b[ep["episode"]]) for ep in a if ep["episode"] in done_b]
+    wins = sum(x and not y for x, y in pairs)
+    losses = sum(y and not x for x, y in pairs)
+    return {"episodes": len(pairs), "wins": wins, "losses": losses, "ties": len(pairs) - wins - losses,
+            "p_value": sign_test_p(wins, losses)}
+
+
+def comparisons(records: dict[str, Sequence[dict[str, Any]]], reference: str = "centroid") -> dict[str, Any]:
+    """The reference strategy (the paper's threshold-centroid) paired against every other strategy."""
+    if reference not in records:
+        return {}
+    return {s: paired_comparison(records[reference], records[s]) for s in records if s != reference}
