@@ -58,6 +58,7 @@ mixed-size towers; docs/engines-mujoco.md has the measurements.
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 from collections import OrderedDict
@@ -71,7 +72,7 @@ import numpy as np
 from stackcause.conditioning import lay_flat
 from stackcause.errors import InvalidInput, SimulationFailed
 from stackcause.geometry import OVERLAP_EPS_M, footprint_axes, footprint_overlap_depth, half_height
-from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, Scene, SimSettings
+from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, RolloutParameters, Scene, SimSettings
 
 try:  # MuJoCo >= 4.0; older releases can only use the loop driver
     from mujoco import batch as _mjbatch
@@ -269,13 +270,16 @@ def validate_scene(scene: Scene, options: EngineOptions | None = None) -> None:
             raise InvalidInput(f"friction must be >= 0, got {body.friction!r}", field=f"{where}.friction")
 
 
-def scene_mjcf(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | None = None) -> str:
+def scene_mjcf(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | None = None,
+               variable: bool = False) -> str:
     """The MJCF of one scene: the table plane and one free box per block.
 
     Bodies are named ``b0``, ``b1``, ... in scene order, so joint i (qpos[7i:7i+7])
     is block i. ``up_axes[i]`` is the local axis (0, 1, 2) of block i that points
     up in its initial pose (default 2, lying flat); that axis is the one shrunk
-    to offset the contact margin. Every rollout overwrites the default pose.
+    to offset the contact margin. Every rollout overwrites the default pose. ``variable``: the model
+    of rollouts with their own physical parameters (:func:`set_parameters`): bodies are not compiled as
+    "simple" (their centre of mass may leave the body frame's origin).
     """
     validate_scene(scene, options)
     up_axes = up_axes or (2,) * scene.n_blocks
@@ -304,7 +308,7 @@ def scene_mjcf(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | 
         collision[up_axes[i]] -= shrink
         z += half[2]
         lines += [
-            f'    <body name="b{i}" pos="0 0 {_fmt(z)}">',
+            f'    <body name="b{i}" pos="0 0 {_fmt(z)}"' + (' simple="false">' if variable else '>'),
             f'      <freejoint name="j{i}"/>',
             f'      <inertial pos="0 0 0" mass="{_fmt(mass)}" diaginertia="{_fmt(inertia)}"/>',
             f'      <geom name="g{i}" type="box" size="{_fmt(tuple(collision))}"'
@@ -316,9 +320,10 @@ def scene_mjcf(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | 
     return "\n".join(lines) + "\n"
 
 
-def compile_scene(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | None = None) -> mujoco.MjModel:
+def compile_scene(scene: Scene, options: EngineOptions, up_axes: tuple[int, ...] | None = None,
+                  variable: bool = False) -> mujoco.MjModel:
     try:
-        return mujoco.MjModel.from_xml_string(scene_mjcf(scene, options, up_axes))
+        return mujoco.MjModel.from_xml_string(scene_mjcf(scene, options, up_axes, variable))
     except ValueError as exc:  # the MJCF compiler's errors
         raise SimulationFailed(f"MuJoCo could not compile the scene: {exc}", field="scene") from exc
 
@@ -520,6 +525,7 @@ class _SceneModel:
         self.options = options
         self._batch: Any = None
         self._data: mujoco.MjData | None = None
+        self.expanded = False  # the batch holds per-simulation masses, frictions, centres of mass
 
     def batch(self, nsim: int) -> Any:
         if self._batch is None or self._batch.nsim < nsim:
@@ -540,10 +546,11 @@ class MujocoBackend(PhysicsBackend):
     """
 
     name = "mujoco"
+    supports_parameters = True
 
     def __init__(self, **options: Any):
         self.options = parse_options(**options)
-        self._models: OrderedDict[tuple[Scene, tuple[int, ...]], _SceneModel] = OrderedDict()
+        self._models: OrderedDict[tuple[Scene, tuple[int, ...], bool], _SceneModel] = OrderedDict()
         self._lock = threading.Lock()
         self._closed = False
 
@@ -582,11 +589,11 @@ class MujocoBackend(PhysicsBackend):
         with self._lock:
             return self._model(scene, tuple(up_axes or (2,) * scene.n_blocks)).model
 
-    def _model(self, scene: Scene, up_axes: tuple[int, ...]) -> _SceneModel:
-        key = (scene, up_axes)
+    def _model(self, scene: Scene, up_axes: tuple[int, ...], variable: bool = False) -> _SceneModel:
+        key = (scene, up_axes, variable)
         entry = self._models.get(key)
         if entry is None:
-            entry = _SceneModel(compile_scene(scene, self.options, up_axes), self.options)
+            entry = _SceneModel(compile_scene(scene, self.options, up_axes, variable), self.options)
             self._models[key] = entry
             while len(self._models) > self.options.model_cache_size:
                 self._models.popitem(last=False)
@@ -594,11 +601,13 @@ class MujocoBackend(PhysicsBackend):
             self._models.move_to_end(key)
         return entry
 
-    def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings) -> RolloutOutcomes:
+    def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings,
+                 parameters: RolloutParameters | None = None) -> RolloutOutcomes:
         if not isinstance(settings, SimSettings):
             raise InvalidInput(f"must be SimSettings, got {type(settings).__name__}", field="settings")
         validate_scene(scene, self.options)
         poses = validate_poses(scene, poses)
+        params = None if parameters is None or parameters.is_empty else parameters.checked(*poses.shape[:2])
         if self.options.snap_tilt_deg > 0 or self.options.snap_gap_m > 0:
             poses = snap_to_contact(scene, poses, self.options.snap_tilt_deg, self.options.snap_gap_m)
         rollouts, n = poses.shape[0], scene.n_blocks
@@ -614,11 +623,12 @@ class MujocoBackend(PhysicsBackend):
             if self._closed:
                 raise SimulationFailed("the MuJoCo backend is closed", field="backend")
             for g, group_axes in enumerate(groups):
-                entry = self._model(scene, tuple(int(a) for a in group_axes))
+                entry = self._model(scene, tuple(int(a) for a in group_axes), variable=params is not None)
                 rows = np.flatnonzero(group_of == g)
                 for start in range(0, rows.size, self.options.max_batch):
                     sel = rows[start : start + self.options.max_batch]
-                    part = run(entry, n, poses_to_qpos(poses[sel]), settings, sel)
+                    part = run(entry, n, poses_to_qpos(poses[sel]), settings, sel,
+                               None if params is None else params.rows(sel))
                     out.fell[sel] = part.fell
                     out.block_fell[sel] = part.block_fell
                     out.max_displacement_m[sel] = part.max_displacement_m
@@ -629,12 +639,48 @@ class MujocoBackend(PhysicsBackend):
         return out
 
 
+def set_parameters(model: mujoco.MjModel, fields: dict[str, np.ndarray], params: RolloutParameters | None) -> None:
+    """Write per-rollout physical parameters into model fields of one or more simulations.
+
+    ``fields`` maps body_mass, body_inertia, body_ipos, geom_friction and geom_priority to (k, ...) arrays
+    (k simulations); ``params`` has k rows (None: the compiled scene's values). Body i + 1 and geom i + 1 are
+    block i (body 0 is the world, geom 0 the table). A block's inertia scales with its mass (a uniform box
+    about its centre of mass); a table friction gives the table contact priority, so its value is used as is.
+    """
+    fields["body_mass"][:] = model.body_mass
+    fields["body_inertia"][:] = model.body_inertia
+    fields["body_ipos"][:] = model.body_ipos
+    fields["geom_friction"][:] = model.geom_friction
+    fields["geom_priority"][:] = model.geom_priority
+    if params is None:
+        return
+    if params.mass_kg is not None:
+        ratio = params.mass_kg / model.body_mass[1:]
+        fields["body_mass"][:, 1:] = params.mass_kg
+        fields["body_inertia"][:, 1:] = model.body_inertia[1:] * ratio[..., None]
+    if params.com_offset_m is not None:
+        fields["body_ipos"][:, 1:] = params.com_offset_m
+    if params.friction is not None:
+        fields["geom_friction"][:, 1:, 0] = params.friction
+    if params.table_friction is not None:
+        fields["geom_friction"][:, 0, 0] = params.table_friction
+        fields["geom_priority"][:, 0] = 1
+
+
+_PARAMETER_FIELDS = ("body_mass", "body_inertia", "body_ipos", "geom_friction", "geom_priority")
+
+
 def _run_batch(
-    entry: _SceneModel, n_blocks: int, qpos0: np.ndarray, settings: SimSettings, rows: np.ndarray
+    entry: _SceneModel, n_blocks: int, qpos0: np.ndarray, settings: SimSettings, rows: np.ndarray,
+    params: RolloutParameters | None = None,
 ) -> RolloutOutcomes:
     rollouts = qpos0.shape[0]
     term = Termination(qpos0, n_blocks, settings, entry.options.timestep_s)
     batch = entry.batch(rollouts)
+    if params is not None or entry.expanded:  # per-simulation fields, or back to the scene's after such a call
+        set_parameters(entry.model, {f: batch.expand(f)[:rollouts] for f in _PARAMETER_FIELDS}, params)
+        batch.set_const()
+        entry.expanded = True
     ids = np.arange(rollouts, dtype=np.int32)
     qpos, qvel, warning = batch.bind("qpos"), batch.bind("qvel"), batch.warning
     try:
@@ -657,11 +703,16 @@ def _run_batch(
 
 
 def _run_loop(
-    entry: _SceneModel, n_blocks: int, qpos0: np.ndarray, settings: SimSettings, rows: np.ndarray
+    entry: _SceneModel, n_blocks: int, qpos0: np.ndarray, settings: SimSettings, rows: np.ndarray,
+    params: RolloutParameters | None = None,
 ) -> RolloutOutcomes:
     model, data = entry.model, entry.data()
     term = Termination(qpos0, n_blocks, settings, entry.options.timestep_s)
     for i in range(qpos0.shape[0]):
+        if params is not None:  # this rollout's own copy of the model
+            model = copy.copy(entry.model)
+            set_parameters(model, {f: getattr(model, f)[None] for f in _PARAMETER_FIELDS}, params.rows([i]))
+            mujoco.mj_setConst(model, data)
         mujoco.mj_resetData(model, data)
         data.qpos[:] = qpos0[i]
         ids = np.array([i])

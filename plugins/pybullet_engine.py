@@ -43,7 +43,7 @@ import numpy as np
 import pybullet as pb
 
 from stackcause.errors import InvalidInput, SimulationFailed
-from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, Scene, SimSettings
+from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, RolloutParameters, Scene, SimSettings
 
 DEFAULT_TIMESTEP_S = 1.0 / 2000.0
 DEFAULT_SOLVER_ITERATIONS = 150
@@ -205,11 +205,15 @@ def configure_world(client: int, settings: EngineSettings) -> None:
     )
 
 
-def build_world(client: int, plan: RolloutPlan, pose: np.ndarray, settings: EngineSettings) -> list[int]:
+def build_world(client: int, plan: RolloutPlan, pose: np.ndarray, settings: EngineSettings,
+                params: dict[str, Any] | None = None) -> list[int]:
     """A fresh world holding the table and the blocks at ``pose`` (n, 7).
 
-    Returns the body id of each block, in scene order.
+    Returns the body id of each block, in scene order. ``params``: one rollout's physical parameters
+    (:meth:`RolloutParameters.row_dict`), see :func:`build_varied_world`.
     """
+    if params is not None:
+        return build_varied_world(client, plan, pose, settings, params)
     configure_world(client, settings)
     _add_table(client, plan)
     ids = [0] * plan.n_blocks
@@ -253,7 +257,61 @@ def build_world(client: int, plan: RolloutPlan, pose: np.ndarray, settings: Engi
     return ids
 
 
-def _add_table(client: int, plan: RolloutPlan) -> None:
+def build_varied_world(client: int, plan: RolloutPlan, com_pose: np.ndarray, settings: EngineSettings,
+                       params: dict[str, Any]) -> list[int]:
+    """A fresh world for one rollout with its own masses, frictions, centres of mass and table friction.
+
+    Each block is its own body whose frame is its centre of mass: the box's collision shape sits at
+    ``-com_offset`` in it, so ``com_pose`` (n, 7) are the centres of mass' poses (:func:`com_poses`).
+    Inertia: a uniform box of the block's mass about the centre of mass. Friction: ``sqrt`` per body as in
+    :func:`build_world`; a table friction t gives the table ``t / sqrt(friction of the bottom block)``, so
+    the bottom block meets the table with exactly t (other blocks on the table with t times the square root
+    of their own over the bottom block's).
+    """
+    configure_world(client, settings)
+    halves = [h for h, _, members in plan.groups for _ in members]
+    order = [i for _, _, members in plan.groups for i in members]
+    half_of = {i: h for i, h in zip(order, halves)}
+    mass_of = {i: m for _, m, members in plan.groups for i in members}
+    mass_of.update(dict(plan.mass_fixes))
+    masses = params.get("mass_kg")
+    frictions = params.get("friction")
+    offsets = params.get("com_offset_m")
+    sqrt_f = list(plan.sqrt_friction) if frictions is None else [math.sqrt(float(f)) for f in frictions]
+    table_f = params.get("table_friction")
+    table_sqrt = sqrt_f[0] if table_f is None else float(table_f) / max(sqrt_f[0], 1e-12)
+    _add_table(client, plan, table_sqrt)
+    rows = com_pose.tolist()
+    ids = []
+    for i in range(plan.n_blocks):
+        half = half_of[i]
+        mass = float(mass_of[i] if masses is None else masses[i])
+        offset = [0.0, 0.0, 0.0] if offsets is None else [-float(v) for v in offsets[i]]
+        shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, collisionFramePosition=offset,
+                                        physicsClientId=client)
+        body = pb.createMultiBody(mass, shape, basePosition=rows[i][:3], baseOrientation=rows[i][3:],
+                                  useMaximalCoordinates=True, physicsClientId=client)
+        inertia = [mass / 3.0 * (half[(k + 1) % 3] ** 2 + half[(k + 2) % 3] ** 2) for k in range(3)]
+        pb.changeDynamics(body, -1, mass=mass, localInertiaDiagonal=inertia, lateralFriction=sqrt_f[i],
+                          rollingFriction=0.0, spinningFriction=0.0, restitution=0.0,
+                          activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=client)
+        ids.append(body)
+    return ids
+
+
+def com_poses(pose: np.ndarray, offsets: np.ndarray | None, sign: float = 1.0) -> np.ndarray:
+    """(n, 7) poses moved by ``sign`` times each block's centre-of-mass offset (in its own frame): centre
+    poses to centre-of-mass poses (sign 1) and back (sign -1)."""
+    if offsets is None:
+        return pose
+    from stackcause.geometry import quat_to_matrix
+
+    out = np.array(pose, dtype=float, copy=True)
+    out[:, 0:3] += sign * np.einsum("nij,nj->ni", quat_to_matrix(out[:, 3:7]), np.asarray(offsets, dtype=float))
+    return out
+
+
+def _add_table(client: int, plan: RolloutPlan, sqrt_friction: float | None = None) -> None:
     table_shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_EXTENTS_M, physicsClientId=client)
     table = pb.createMultiBody(
         0.0,
@@ -265,7 +323,7 @@ def _add_table(client: int, plan: RolloutPlan) -> None:
     pb.changeDynamics(
         table,
         -1,
-        lateralFriction=plan.table_sqrt_friction,
+        lateralFriction=plan.table_sqrt_friction if sqrt_friction is None else sqrt_friction,
         rollingFriction=0.0,
         spinningFriction=0.0,
         restitution=0.0,
@@ -489,6 +547,7 @@ class PybulletBackend(PhysicsBackend):
     """
 
     name = "pybullet"
+    supports_parameters = True
 
     def __init__(self, **options: Any) -> None:
         self.settings = EngineSettings.from_options(options)
@@ -505,19 +564,24 @@ class PybulletBackend(PhysicsBackend):
             sched = self._schedules[settings] = CheckSchedule.make(self.settings.timestep_s, settings)
         return sched
 
-    def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings) -> RolloutOutcomes:
+    def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings,
+                 parameters: RolloutParameters | None = None) -> RolloutOutcomes:
         if self._client is None:
             raise SimulationFailed("the pybullet backend is closed", field="backend")
         plan = RolloutPlan.for_scene(scene)
         arr = validate_poses(scene, poses)
+        params = None if parameters is None or parameters.is_empty else parameters.checked(*arr.shape[:2])
         sched = self._schedule(settings)
         r, n = arr.shape[0], scene.n_blocks
         out = RolloutOutcomes.empty(r, n, with_poses=settings.record_final_poses)
         client = self._client
         for i in range(r):
+            row = None if params is None else params.row_dict(i)
+            offsets = None if row is None else row["com_offset_m"]
             try:
-                ids = build_world(client, plan, arr[i], self.settings)
-                res = run_rollout(client, ids, arr[i], sched)
+                start = com_poses(arr[i], offsets)  # the bodies' frames are their centres of mass
+                ids = build_world(client, plan, start, self.settings, row)
+                res = run_rollout(client, ids, start, sched)
             except pb.error as exc:
                 raise SimulationFailed(f"pybullet failed on rollout {i}: {exc}", field="poses") from exc
             out.fell[i] = res.fell
@@ -526,7 +590,7 @@ class PybulletBackend(PhysicsBackend):
             out.max_tilt_deg[i] = res.max_tilt_deg
             out.sim_time_s[i] = res.sim_time_s
             if out.final_poses is not None:
-                out.final_poses[i] = res.final_pose
+                out.final_poses[i] = com_poses(np.array(res.final_pose), offsets, -1.0)
         return out
 
     def describe(self) -> dict[str, Any]:

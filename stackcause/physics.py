@@ -43,6 +43,70 @@ class Scene:
 
 
 @dataclass(frozen=True)
+class RolloutParameters:
+    """Per-rollout physical parameters, the exogenous physical variables of the SCM drawn by the coordinator.
+
+    Every array has one row per rollout; a field left None means the scene's own value in every rollout.
+
+    - ``mass_kg`` (R, n): each block's mass (the inertia of a uniform box of that mass about its centre of mass);
+    - ``friction`` (R, n): each block's sliding friction coefficient, combined by the engine's rule;
+    - ``com_offset_m`` (R, n, 3): each block's centre of mass in its own frame, from its geometric centre
+      (the pose stays the geometric centre's);
+    - ``table_friction`` (R,): the table's coefficient, used as is at every block-table contact.
+
+    Backends that honour them say so with ``supports_parameters``; giving parameters to one that does not is
+    an error, never silently ignored.
+    """
+
+    mass_kg: np.ndarray | None = None
+    friction: np.ndarray | None = None
+    com_offset_m: np.ndarray | None = None
+    table_friction: np.ndarray | None = None
+
+    FIELDS: ClassVar[tuple[str, ...]] = ("mass_kg", "friction", "com_offset_m", "table_friction")
+
+    def shape_of(self, name: str, rollouts: int, blocks: int) -> tuple[int, ...]:
+        return {"mass_kg": (rollouts, blocks), "friction": (rollouts, blocks), "com_offset_m": (rollouts, blocks, 3),
+                "table_friction": (rollouts,)}[name]
+
+    def checked(self, rollouts: int, blocks: int) -> "RolloutParameters":
+        """These parameters as float64 arrays of the right shapes; :class:`~stackcause.errors.InvalidInput`
+        naming the field otherwise (masses positive, frictions non-negative, offsets finite)."""
+        from .errors import InvalidInput
+
+        out = {}
+        for name in self.FIELDS:
+            value = getattr(self, name)
+            if value is None:
+                out[name] = None
+                continue
+            arr = np.asarray(value, dtype=np.float64)
+            want = self.shape_of(name, rollouts, blocks)
+            if arr.shape != want:
+                raise InvalidInput(f"must have shape {want}, got {arr.shape}", field=f"parameters.{name}")
+            if not np.isfinite(arr).all():
+                raise InvalidInput("must be finite", field=f"parameters.{name}")
+            if name == "mass_kg" and (arr <= 0).any():
+                raise InvalidInput("masses must be positive", field=f"parameters.{name}")
+            if name in ("friction", "table_friction") and (arr < 0).any():
+                raise InvalidInput("frictions must be >= 0", field=f"parameters.{name}")
+            out[name] = arr
+        return RolloutParameters(**out)
+
+    def rows(self, sel: np.ndarray) -> "RolloutParameters":
+        """The parameters of rollouts ``sel`` (an index array or a mask)."""
+        return RolloutParameters(**{k: None if getattr(self, k) is None else np.asarray(getattr(self, k))[sel]
+                                    for k in self.FIELDS})
+
+    @property
+    def is_empty(self) -> bool:
+        return all(getattr(self, k) is None for k in self.FIELDS)
+
+    def row_dict(self, i: int) -> dict[str, Any]:
+        return {k: None if getattr(self, k) is None else np.asarray(getattr(self, k))[i] for k in self.FIELDS}
+
+
+@dataclass(frozen=True)
 class SimSettings:
     """Termination rules shared by every backend.
 
@@ -176,13 +240,19 @@ class PhysicsBackend(abc.ABC):
       sampled state with :func:`stackcause.geometry.settle_heights`); the
       engines are calibrated for that, not for the 1.5 mm a tower file tolerates.
     - Engine failures raise :class:`stackcause.errors.SimulationFailed`.
+    - ``parameters`` (:class:`RolloutParameters`) override the scene's masses, frictions, centres of mass
+      and the table's friction per rollout; a backend without ``supports_parameters`` refuses them
+      (:func:`refuse_parameters`).
     """
 
     name: ClassVar[str] = ""
+    supports_parameters: ClassVar[bool] = False
+    """Whether ``simulate`` honours per-rollout :class:`RolloutParameters` (masses, frictions, centres of mass)."""
 
     @abc.abstractmethod
-    def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings) -> RolloutOutcomes:
-        ...
+    def simulate(self, scene: Scene, poses: np.ndarray, settings: SimSettings,
+                 parameters: RolloutParameters | None = None) -> RolloutOutcomes:
+        """Rollouts from ``poses``; ``parameters``: per-rollout physical parameters (None: the scene's)."""
 
     def describe(self) -> dict[str, Any]:
         """Engine version and solver settings, for answers and benchmarks."""
@@ -196,3 +266,12 @@ class PhysicsBackend(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def refuse_parameters(backend: "PhysicsBackend", parameters: RolloutParameters | None) -> None:
+    """For backends that do not honour per-rollout parameters: refuse any that are given."""
+    if parameters is not None and not parameters.is_empty:
+        from .errors import InvalidInput
+
+        raise InvalidInput(f"backend {backend.name!r} does not take per-rollout physical parameters",
+                           field="parameters")
