@@ -45,6 +45,8 @@ def certify(job: RolloutJob, bound: float = CERTIFY_BOUND, falls: bool = True) -
     """Per rollout of ``job``: 1 certified stood, 0 certified fell, -1 to be simulated; and the certified
     rows' outcomes (rows marked -1 are placeholders). With ``falls`` false only stands are certified
     (for plans that report which blocks fell)."""
+    if job.parameters is not None:  # the oracle judges the scene's masses and centres, not a rollout's own
+        return np.full(job.rollouts, -1, dtype=np.int8), RolloutOutcomes.empty(job.rollouts, job.scene.n_blocks)
     bodies = job.scene.bodies
     sizes = np.array([b.size_m for b in bodies], dtype=float)
     masses = np.array([b.mass_kg for b in bodies], dtype=float)

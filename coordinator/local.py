@@ -32,7 +32,12 @@ def run_plan(plan: QueryPlan, backend: PhysicsBackend) -> dict[str, Any]:
         job, known = queue.popleft()
         if job.key in cancelled:
             continue
-        outcomes = known if known is not None else backend.simulate(job.scene, job.poses, job.settings)
+        if known is not None:
+            outcomes = known
+        elif job.parameters is not None:
+            outcomes = backend.simulate(job.scene, job.poses, job.settings, job.parameters)
+        else:
+            outcomes = backend.simulate(job.scene, job.poses, job.settings)
         answer = take(plan.on_result(job, outcomes))
     answer = dict(answer)
     answer.setdefault("backend", backend.name)

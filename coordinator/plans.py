@@ -17,7 +17,7 @@ import numpy as np
 
 from stackcause import stats
 from stackcause.noise import sample_true_states
-from stackcause.physics import RolloutOutcomes, Scene, SimSettings
+from stackcause.physics import RolloutOutcomes, RolloutParameters, Scene, SimSettings
 
 from .requests import StabilityRequest
 
@@ -33,6 +33,7 @@ class RolloutJob:
     poses: np.ndarray  # (R, n, 7) concrete initial states
     settings: SimSettings
     tag: Any = None  # the plan's own bookkeeping (e.g. which candidate, which world)
+    parameters: RolloutParameters | None = None  # per-rollout physical parameters (None: the scene's)
 
     @property
     def rollouts(self) -> int:
@@ -65,8 +66,11 @@ def sample_chunks(n_samples: int, chunk: int) -> list[np.ndarray]:
 class StabilityPlan:
     """Monte Carlo over S0 ~ p(S0 | z0) with A = NULL: one rollout per sample.
 
-    Without sensor noise every sample is the observed tower itself and the engines are deterministic, so one
-    rollout is the exact answer: the plan runs one, and the answer says ``deterministic`` (``ci`` is [p, p]).
+    With a physical prior (``request.physical``) each sample also draws its masses, frictions, centres of mass
+    and table friction (:meth:`stackcause.noise.PhysicalPrior.draw`), sent with the job.
+
+    Without sensor noise or physical uncertainty every sample is the observed tower itself and the engines are
+    deterministic, so one rollout is the exact answer: the plan runs one, and the answer says ``deterministic`` (``ci`` is [p, p]).
 
     Jobs are planned ``window`` at a time (the next one as each result comes
     in), so drawing and settling the poses of a large query is spread over its
@@ -81,7 +85,7 @@ class StabilityPlan:
         self.backend = request.backend
         self.job_rollouts = max(1, int(job_rollouts))
         self.window = max(1, int(window))
-        self.deterministic = request.sensor_noise.is_zero
+        self.deterministic = request.sensor_noise.is_zero and request.physical.is_zero
         self.samples = 1 if self.deterministic else request.samples
         self._chunks = math.ceil(self.samples / self.job_rollouts)
         self._planned = 0  # chunks handed out so far, in order
@@ -100,7 +104,9 @@ class StabilityPlan:
             lo = key * self.job_rollouts
             idx = np.arange(lo, min(lo + self.job_rollouts, self.samples))
             poses = sample_true_states(tower.poses, tower.sizes, req.sensor_noise, req.seed, idx)
-            jobs.append(RolloutJob(key, tower.scene, poses, req.settings, tag=idx))
+            params = req.physical.draw(req.seed, idx, tower.masses, np.array([b.friction for b in tower.blocks]),
+                                       tower.sizes)
+            jobs.append(RolloutJob(key, tower.scene, poses, req.settings, tag=idx, parameters=params))
             self._pending.add(key)
             self._planned += 1
             count -= 1
@@ -145,6 +151,7 @@ class StabilityPlan:
             "rollouts": n,
             "seed": req.seed,
             "sensor_noise": req.sensor_noise.to_dict(),
+            **({} if req.physical.is_zero else {"physical": req.physical.to_dict()}),
             "blocks": [
                 {"name": b.name, "p_fell": float(self._block_fell[:, i].mean())} for i, b in enumerate(req.tower.blocks)
             ],

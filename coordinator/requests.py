@@ -14,7 +14,7 @@ from typing import Any
 from stackcause import defaults
 from stackcause.conditioning import ConditionedTower, Tolerances, condition_observation
 from stackcause.errors import InvalidInput, LimitExceeded
-from stackcause.noise import SensorNoise
+from stackcause.noise import PhysicalPrior, SensorNoise
 from stackcause.physics import SimSettings
 from stackcause.tower import MAX_BLOCKS, Tower, parse_tower
 
@@ -54,6 +54,7 @@ class StabilityRequest:
     settings: SimSettings = field(default_factory=SimSettings)
     observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
     physics_only: bool = False  # simulate every outcome, certify none (coordinator/certify.py)
+    physical: PhysicalPrior = field(default_factory=PhysicalPrior)  # physical-parameter uncertainty (physical_field)
 
 
 def bool_field(data: dict[str, Any], name: str, default: bool) -> bool:
@@ -122,10 +123,12 @@ def backend_field(data: dict[str, Any]) -> str | None:
     return value
 
 
-def observation_field(data: dict[str, Any], limits: Limits, name: str = "tower") -> ConditionedTower:
+def observation_field(data: dict[str, Any], limits: Limits, name: str = "tower",
+                      allow_physical: bool = False) -> ConditionedTower:
     """The observed tower ``data[name]``, checked, counted, then conditioned
     (:func:`stackcause.conditioning.condition_observation`) with the request's
-    ``conditioning`` tolerances."""
+    ``conditioning`` tolerances. A tower that sets physical uncertainty (blocks' ``uncertainty``, ``table``)
+    is refused unless the query honours it (``allow_physical``: stability queries so far), never ignored."""
     raw = data.get(name)
     blocks = raw.get("blocks") if isinstance(raw, dict) else None
     if isinstance(blocks, list) and len(blocks) > limits.max_blocks:  # before any geometry
@@ -135,6 +138,9 @@ def observation_field(data: dict[str, Any], limits: Limits, name: str = "tower")
             limit=limits.max_blocks,
         )
     tower = parse_tower(raw, field=name, check_physics=False)
+    if not allow_physical and not tower.physical_prior.is_zero:
+        raise InvalidInput("sets physical uncertainty (blocks' 'uncertainty' or 'table'), which only stability "
+                           "queries take so far", field=name)
     return condition_observation(tower, Tolerances.from_dict(data.get("conditioning")), field=f"{name}.blocks")
 
 
@@ -149,12 +155,21 @@ def settings_field(data: dict[str, Any]) -> SimSettings:
     return SimSettings.from_dict(value)
 
 
+def physical_field(data: dict[str, Any], tower: Tower) -> PhysicalPrior:
+    """The prior over the physical parameters: the request's ``physical`` (the same uncertainty for every
+    block, and the table's) where given, else what the tower file sets (blocks' ``uncertainty``, ``table``)."""
+    if data.get("physical") is None:
+        return tower.physical_prior
+    return PhysicalPrior.from_dict(data["physical"], "physical", tower.n_blocks)
+
+
 def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
     data = check_fields(
-        data, {"v", "tower", "conditioning", "samples", "seed", "sensor_noise", "backend", "settings", "physics_only"},
+        data, {"v", "tower", "conditioning", "samples", "seed", "sensor_noise", "backend", "settings", "physics_only",
+               "physical"},
         {"tower"},
     )
-    observation = observation_field(data, limits)
+    observation = observation_field(data, limits, allow_physical=True)
     return StabilityRequest(
         tower=observation.tower,
         observation=observation,
@@ -164,4 +179,5 @@ def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
         backend=backend_field(data),
         settings=settings_field(data),
         physics_only=bool_field(data, "physics_only", False),
+        physical=physical_field(data, observation.tower),
     )

@@ -583,7 +583,7 @@ class CoordinatorService:
 
     def _send(self, ins: dispatch.SendJob) -> None:
         job = ins.job
-        payload = protocol.encode_job(ins.job_id, ins.backend, job.scene, job.poses, job.settings)
+        payload = protocol.encode_job(ins.job_id, ins.backend, job.scene, job.poses, job.settings, job.parameters)
         bound = protocol.result_bytes_bound(job.rollouts, job.scene.n_blocks, job.settings.record_final_poses)
         box: dict[str, Any] = {"forged": 0}
         attempt_id = ins.attempt_id

@@ -77,6 +77,12 @@ def groups(results: Mapping[str, RolloutOutcomes], compare: str = "exact") -> li
 
 
 def content_key(job: RolloutJob) -> tuple:
-    """Identifies a job by what it simulates (scene, settings, poses), so a rebuilt plan's identical job is found."""
+    """Identifies a job by what it simulates (scene, settings, poses, physical parameters), so a rebuilt plan's
+    identical job is found."""
     poses = np.ascontiguousarray(job.poses, dtype="<f8")
-    return job.scene, job.settings, poses.shape, hashlib.blake2b(poses.tobytes(), digest_size=16).digest()
+    digest = hashlib.blake2b(poses.tobytes(), digest_size=16)
+    if job.parameters is not None:
+        for name in job.parameters.FIELDS:
+            value = getattr(job.parameters, name)
+            digest.update(name.encode() + (b"-" if value is None else np.ascontiguousarray(value, dtype="<f8").tobytes()))
+    return job.scene, job.settings, poses.shape, digest.digest()

@@ -151,3 +151,139 @@ def sample_true_states(
         poses = perturb_poses(poses, sensor.draw(seed, SENSOR_STREAM, idx, observed.shape[0]))
     beside = geometry.same_level(sizes, observed)
     return geometry.settle_heights(sizes, poses, beside if beside.any() else None)
+
+
+# --- physical parameters -----------------------------------------------------------------------------
+
+MASS_STREAM = "mass"
+FRICTION_STREAM = "friction"
+COM_STREAM = "com"
+TABLE_FRICTION_STREAM = "table-friction"
+MAX_REL_SIGMA = 1.0
+MAX_COM_SIGMA_M = 0.05
+COM_INSIDE = 0.4
+"""A drawn centre-of-mass offset is clipped to this fraction of the block's extent either way (inside it)."""
+
+
+@dataclass(frozen=True)
+class BlockUncertainty:
+    """The prior over one block's physical parameters, around the values its tower file gives.
+
+    Mass and friction are log-normal about the given value (``value * exp(sigma * N(0, 1))``: positive,
+    median the given value); the centre of mass is the geometric centre plus N(0, ``com_sigma_m``) on each
+    of the block's own axes, clipped to 40% of the extent either way."""
+
+    mass_rel_sigma: float = 0.0
+    friction_rel_sigma: float = 0.0
+    com_sigma_m: float = 0.0
+
+    NAMES = ("mass_rel_sigma", "friction_rel_sigma", "com_sigma_m")
+
+    @property
+    def is_zero(self) -> bool:
+        return not (self.mass_rel_sigma or self.friction_rel_sigma or self.com_sigma_m)
+
+    def to_dict(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in self.NAMES}
+
+    @classmethod
+    def from_dict(cls, data: Any, field: str) -> "BlockUncertainty":
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            raise InvalidInput(f"must be an object with {', '.join(cls.NAMES)}", field=field)
+        unknown = sorted(set(data) - set(cls.NAMES))
+        if unknown:
+            raise InvalidInput(f"unknown field {unknown[0]!r} (allowed: {', '.join(cls.NAMES)})",
+                               field=f"{field}.{unknown[0]}")
+        return cls(**{k: _sigma(data, k, MAX_COM_SIGMA_M if k == "com_sigma_m" else MAX_REL_SIGMA, field)
+                      for k in cls.NAMES if k in data})
+
+
+def _sigma(data: dict[str, Any], name: str, limit: float, field: str) -> float:
+    v = data[name]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise InvalidInput("must be a finite number", field=f"{field}.{name}")
+    if not (0 <= v <= limit):
+        raise InvalidInput(f"must be within [0, {limit:g}], got {v}", field=f"{field}.{name}", limit=limit)
+    return float(v)
+
+
+@dataclass(frozen=True)
+class PhysicalPrior:
+    """The exogenous physical variables of the SCM: per-block masses, frictions and centres of mass, and the
+    table's friction, each drawn per sample from its own counter-based stream (sample k's parameters are the
+    same in every job, on every worker, for every candidate: common random numbers).
+
+    ``blocks[i]`` is block i's :class:`BlockUncertainty`; ``table_friction`` the table's coefficient (None:
+    the engine's rule, each block's own) with ``table_friction_rel_sigma`` log-normal about it."""
+
+    blocks: tuple[BlockUncertainty, ...] = ()
+    table_friction: float | None = None
+    table_friction_rel_sigma: float = 0.0
+
+    @property
+    def is_zero(self) -> bool:
+        return all(b.is_zero for b in self.blocks) and self.table_friction is None
+
+    def for_blocks(self, n: int) -> "PhysicalPrior":
+        """This prior over a tower of n blocks (blocks past the listed ones: no uncertainty)."""
+        blocks = tuple(self.blocks[:n]) + (BlockUncertainty(),) * max(0, n - len(self.blocks))
+        return PhysicalPrior(blocks, self.table_friction, self.table_friction_rel_sigma)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"blocks": [b.to_dict() for b in self.blocks], "table_friction": self.table_friction,
+                "table_friction_rel_sigma": self.table_friction_rel_sigma}
+
+    def draw(self, seed: int, sample_indices: np.ndarray, masses: np.ndarray, frictions: np.ndarray,
+             sizes: np.ndarray) -> Any:
+        """The :class:`stackcause.physics.RolloutParameters` of the samples (None when there is no uncertainty).
+
+        ``masses``, ``frictions`` (n,) and ``sizes`` (n, 3) are the tower's given values."""
+        from .physics import RolloutParameters
+
+        if self.is_zero:
+            return None
+        idx = np.asarray(sample_indices)
+        prior = self.for_blocks(len(masses))
+        mass_sigma = np.array([b.mass_rel_sigma for b in prior.blocks])
+        friction_sigma = np.array([b.friction_rel_sigma for b in prior.blocks])
+        com_sigma = np.array([b.com_sigma_m for b in prior.blocks])
+        n = len(masses)
+        mass = friction = com = table = None
+        if mass_sigma.any():
+            mass = np.asarray(masses)[None] * np.exp(mass_sigma[None] * normals(seed, MASS_STREAM, idx, n))
+        if friction_sigma.any():
+            friction = np.asarray(frictions)[None] * np.exp(
+                friction_sigma[None] * normals(seed, FRICTION_STREAM, idx, n))
+        if com_sigma.any():
+            limit = COM_INSIDE * np.asarray(sizes)[None]
+            raw = normals(seed, COM_STREAM, idx, 3 * n).reshape(-1, n, 3) * com_sigma[None, :, None]
+            com = np.clip(raw, -limit, limit)
+        if self.table_friction is not None:
+            table = self.table_friction * np.exp(self.table_friction_rel_sigma
+                                                  * normals(seed, TABLE_FRICTION_STREAM, idx, 1)[:, 0])
+        return RolloutParameters(mass_kg=mass, friction=friction, com_offset_m=com, table_friction=table)
+
+    @classmethod
+    def from_dict(cls, data: Any, field: str, n_blocks: int) -> "PhysicalPrior":
+        """From the API's ``physical`` field: the same uncertainty for every block (``mass_rel_sigma``,
+        ``friction_rel_sigma``, ``com_sigma_m``) and the table's ``table_friction`` with its
+        ``table_friction_rel_sigma``."""
+        if data is None:
+            return cls()
+        names = BlockUncertainty.NAMES + ("table_friction", "table_friction_rel_sigma")
+        if not isinstance(data, dict):
+            raise InvalidInput(f"must be an object with {', '.join(names)}", field=field)
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise InvalidInput(f"unknown field {unknown[0]!r} (allowed: {', '.join(names)})",
+                               field=f"{field}.{unknown[0]}")
+        block = BlockUncertainty.from_dict({k: data[k] for k in BlockUncertainty.NAMES if k in data}, field)
+        table = None
+        if data.get("table_friction") is not None:
+            table = _sigma(data, "table_friction", 10.0, field)
+        rel = _sigma(data, "table_friction_rel_sigma", MAX_REL_SIGMA, field) if "table_friction_rel_sigma" in data else 0.0
+        if rel and table is None:
+            raise InvalidInput("needs table_friction (the median it varies about)", field=f"{field}.table_friction_rel_sigma")
+        return cls((block,) * n_blocks, table, rel)

@@ -27,7 +27,7 @@ import msgpack
 import numpy as np
 
 from .errors import LimitExceeded, MalformedPayload
-from .physics import POSE_WIDTH, BlockBody, RolloutOutcomes, Scene, SimSettings
+from .physics import POSE_WIDTH, BlockBody, RolloutOutcomes, RolloutParameters, Scene, SimSettings
 
 API_VERSION = 1
 API_PREFIX = f"stackcause/api/v{API_VERSION}"
@@ -204,6 +204,7 @@ class JobMessage:
     scene: Scene
     poses: np.ndarray
     settings: SimSettings
+    parameters: RolloutParameters | None = None
 
 
 @dataclass
@@ -214,10 +215,16 @@ class ResultMessage:
     compute_s: float
 
 
-def encode_job(job_id: str, backend: str, scene: Scene, poses: np.ndarray, settings: SimSettings) -> bytes:
+def encode_job(job_id: str, backend: str, scene: Scene, poses: np.ndarray, settings: SimSettings,
+               parameters: RolloutParameters | None = None) -> bytes:
     poses = np.ascontiguousarray(poses, dtype="<f8")
+    extra = {}
+    if parameters is not None:  # per-rollout physical parameters: little-endian float64 arrays by field
+        extra["parameters"] = {name: np.ascontiguousarray(getattr(parameters, name), dtype="<f8").tobytes()
+                               for name in parameters.FIELDS if getattr(parameters, name) is not None}
     return msgpack.packb(
         {
+            **extra,
             "v": API_VERSION,
             "job": job_id,
             "backend": backend,
@@ -236,7 +243,17 @@ def decode_job(payload: bytes) -> JobMessage:
     bodies = tuple(BlockBody(str(r[0]), (float(r[1]), float(r[2]), float(r[3])), float(r[4]), float(r[5])) for r in msg["scene"])
     rollouts = int(msg["rollouts"])
     poses = np.frombuffer(msg["poses"], dtype="<f8").reshape(rollouts, len(bodies), POSE_WIDTH)
-    return JobMessage(str(msg["job"]), str(msg["backend"]), Scene(bodies), poses, SimSettings.from_dict(msg["settings"]))
+    parameters = None
+    if msg.get("parameters") is not None:
+        template = RolloutParameters()
+        fields = {}
+        for name, raw in msg["parameters"].items():
+            if name not in RolloutParameters.FIELDS:
+                raise ValueError(f"unknown physical parameter {name!r}")
+            fields[name] = np.frombuffer(raw, dtype="<f8").reshape(template.shape_of(name, rollouts, len(bodies)))
+        parameters = RolloutParameters(**fields)
+    return JobMessage(str(msg["job"]), str(msg["backend"]), Scene(bodies), poses, SimSettings.from_dict(msg["settings"]),
+                      parameters)
 
 
 def result_bytes_bound(rollouts: int, blocks: int, final_poses: bool) -> int:

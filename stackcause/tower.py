@@ -11,7 +11,11 @@ SI units, z up, the table top at z = 0, blocks listed bottom to top. ``size``
 is the block's full extent along its own x, y, z axes; ``position`` is its
 centre; ``orientation`` a unit quaternion ``[x, y, z, w]`` (default identity)
 that must leave the block lying on one of its faces; ``friction`` the sliding
-friction coefficient (default 0.5).
+friction coefficient (default 0.5). Optional physical uncertainty (the prior over the
+exogenous physical variables, :class:`stackcause.noise.PhysicalPrior`): a block's
+``"uncertainty": {"mass_rel_sigma": 0.1, "friction_rel_sigma": 0.2, "com_sigma_m": 0.002}``
+(log-normal mass and friction about the given values, the centre of mass off the geometric centre)
+and the tower's ``"table": {"friction": 0.5, "friction_rel_sigma": 0.2}``.
 
 :func:`parse_tower` checks the structure (every error names the field) and then
 the physics: the tower is *conditioned* (:mod:`stackcause.conditioning`): a tower
@@ -32,6 +36,7 @@ import numpy as np
 
 from . import geometry, plausibility
 from .errors import InvalidInput, InvalidTower, LimitExceeded
+from .noise import BlockUncertainty, PhysicalPrior
 from .physics import BlockBody, Scene
 
 FLAT_TOLERANCE_DEG = 2.0
@@ -45,9 +50,10 @@ MAX_EXTENT_M = 10.0
 MAX_MASS_KG = 1000.0
 MAX_FRICTION = 10.0
 
-_BLOCK_FIELDS = {"name", "size", "mass", "position", "orientation", "friction"}
+_BLOCK_FIELDS = {"name", "size", "mass", "position", "orientation", "friction", "uncertainty"}
 _BLOCK_REQUIRED = ("name", "size", "mass", "position")
-_TOWER_FIELDS = {"blocks", "name", "description"}
+_TOWER_FIELDS = {"blocks", "name", "description", "table"}
+_TABLE_FIELDS = ("friction", "friction_rel_sigma")
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,8 @@ class Block:
     position_m: tuple[float, float, float]
     orientation_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
     friction: float = DEFAULT_FRICTION
+    # the prior over its mass, friction and centre of mass about the values above (the file's "uncertainty")
+    uncertainty: BlockUncertainty = BlockUncertainty()
 
     @property
     def body(self) -> BlockBody:
@@ -85,6 +93,7 @@ class Block:
             "position": list(self.position_m),
             "orientation": list(self.orientation_xyzw),
             "friction": self.friction,
+            **({} if self.uncertainty.is_zero else {"uncertainty": self.uncertainty.to_dict()}),
         }
 
 
@@ -93,6 +102,14 @@ class Tower:
     """Blocks bottom to top. Build with :func:`parse_tower` to get a checked one."""
 
     blocks: tuple[Block, ...]
+    table_friction: float | None = None  # the table's coefficient (None: each block's own); the file's "table"
+    table_friction_rel_sigma: float = 0.0
+
+    @property
+    def physical_prior(self) -> PhysicalPrior:
+        """The prior over the physical parameters this tower's file sets (blocks' uncertainty, the table)."""
+        return PhysicalPrior(tuple(b.uncertainty for b in self.blocks), self.table_friction,
+                             self.table_friction_rel_sigma)
 
     @property
     def n_blocks(self) -> int:
@@ -116,13 +133,16 @@ class Tower:
         return np.array([b.pose for b in self.blocks], dtype=float)
 
     def with_poses(self, poses: np.ndarray) -> "Tower":
-        return Tower(tuple(b.with_pose(p) for b, p in zip(self.blocks, poses)))
+        return replace(self, blocks=tuple(b.with_pose(p) for b, p in zip(self.blocks, poses)))
 
     def with_block(self, block: Block) -> "Tower":
-        return Tower(self.blocks + (block,))
+        return replace(self, blocks=self.blocks + (block,))
 
     def to_dict(self) -> dict[str, Any]:
-        return {"blocks": [b.to_dict() for b in self.blocks]}
+        out: dict[str, Any] = {"blocks": [b.to_dict() for b in self.blocks]}
+        if self.table_friction is not None:
+            out["table"] = {"friction": self.table_friction, "friction_rel_sigma": self.table_friction_rel_sigma}
+        return out
 
     def top_z(self) -> float:
         hz = geometry.half_height(self.sizes, self.poses[:, 3:7])
@@ -168,7 +188,8 @@ def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True, 
         raise InvalidTower(f"must be an object with a 'blocks' list, got {_type_name(data)}", field=field)
     extra = sorted(set(data) - _TOWER_FIELDS)
     if extra:
-        raise InvalidTower(f"unknown field {extra[0]!r} (allowed: blocks, name, description)", field=f"{field}.{extra[0]}")
+        raise InvalidTower(f"unknown field {extra[0]!r} (allowed: blocks, name, description, table)",
+                           field=f"{field}.{extra[0]}")
     if "blocks" not in data:
         raise InvalidTower("missing required field 'blocks'", field=f"{field}.blocks")
     blocks_data = data["blocks"]
@@ -185,7 +206,8 @@ def parse_tower(data: Any, *, field: str = "tower", check_physics: bool = True, 
     for i, name in enumerate(names):
         if name in names[:i]:
             raise InvalidTower(f"duplicate block name {name!r}", field=f"{field}.blocks[{i}].name")
-    tower = Tower(blocks)
+    table_friction, table_sigma = _table(data.get("table"), f"{field}.table")
+    tower = Tower(blocks, table_friction, table_sigma)
     if check_physics:
         from .conditioning import condition_observation
 
@@ -248,7 +270,30 @@ def parse_block(data: Any, *, field: str = "block", require_position: bool = Tru
             raise InvalidTower(
                 f"must be within [0, {MAX_FRICTION}], got {friction}", field=f"{field}.friction", limit=[0, MAX_FRICTION]
             )
-    return Block(name, size, mass, position, orientation, friction)  # type: ignore[arg-type]
+    uncertainty = BlockUncertainty.from_dict(data.get("uncertainty"), f"{field}.uncertainty")
+    return Block(name, size, mass, position, orientation, friction, uncertainty)  # type: ignore[arg-type]
+
+
+def _table(data: Any, field: str) -> tuple[float | None, float]:
+    """The tower file's ``table``: its ``friction`` and the log-normal ``friction_rel_sigma`` about it."""
+    if data is None:
+        return None, 0.0
+    if not isinstance(data, dict):
+        raise InvalidTower(f"must be an object with {', '.join(_TABLE_FIELDS)}, got {_type_name(data)}", field=field)
+    unknown = sorted(set(data) - set(_TABLE_FIELDS))
+    if unknown:
+        raise InvalidTower(f"unknown field {unknown[0]!r} (allowed: {', '.join(_TABLE_FIELDS)})",
+                           field=f"{field}.{unknown[0]}")
+    if "friction" not in data:
+        raise InvalidTower("missing required field 'friction'", field=f"{field}.friction")
+    friction = _number(data["friction"], f"{field}.friction")
+    if not (0 <= friction <= MAX_FRICTION):
+        raise InvalidTower(f"must be within [0, {MAX_FRICTION}], got {friction}", field=f"{field}.friction",
+                           limit=[0, MAX_FRICTION])
+    sigma = _number(data.get("friction_rel_sigma", 0.0), f"{field}.friction_rel_sigma")
+    if not (0 <= sigma <= 1):
+        raise InvalidTower(f"must be within [0, 1], got {sigma}", field=f"{field}.friction_rel_sigma", limit=[0, 1])
+    return friction, sigma
 
 
 def _type_name(value: Any) -> str:

@@ -104,3 +104,87 @@ def test_mujoco_loop_driver_agrees_with_the_batch_driver_on_parameters():
         b = loop.simulate(COUNTERWEIGHT, poses, settings, params)
     np.testing.assert_array_equal(a.fell, b.fell)
     np.testing.assert_allclose(a.final_poses, b.final_poses, atol=1e-9)
+
+
+# --- the prior: tower format, API, streams, the farm ----------------------------------------------------
+
+COUNTERWEIGHT_TOWER = {"blocks": [
+    {"name": "base", "size": [0.05, 0.05, 0.05], "mass": 0.1, "position": [0, 0, 0.025]},
+    {"name": "beam", "size": [0.15, 0.05, 0.02], "mass": 0.1, "position": [0.04, 0, 0.06]},
+    {"name": "weight", "size": [0.03, 0.05, 0.03], "mass": 0.1, "position": [-0.02, 0, 0.085],
+     "uncertainty": {"mass_rel_sigma": 1.0}}]}
+
+
+def test_the_tower_format_carries_the_prior_and_names_bad_fields():
+    import json
+    from pathlib import Path
+
+    import jsonschema
+
+    from stackcause.errors import InvalidTower
+    from stackcause.tower import parse_tower
+
+    data = {**COUNTERWEIGHT_TOWER, "table": {"friction": 0.4, "friction_rel_sigma": 0.2}}
+    schema = json.loads((Path(__file__).parents[1] / "stackcause/schema/tower.schema.json").read_text())
+    jsonschema.validate(data, schema)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**data, "table": {"friction": 0.4, "mu": 1}}, schema)
+    tower = parse_tower(data)
+    prior = tower.physical_prior
+    assert prior.blocks[2].mass_rel_sigma == 1.0 and prior.blocks[0].is_zero
+    assert prior.table_friction == 0.4 and prior.table_friction_rel_sigma == 0.2
+    assert parse_tower(tower.to_dict()) == tower  # the prior survives the round trip
+    assert parse_tower(tower.with_poses(tower.poses).to_dict()).physical_prior == prior
+    bad = {"blocks": [{**COUNTERWEIGHT_TOWER["blocks"][0], "uncertainty": {"mass_rel_sigma": 2}}]}
+    with pytest.raises(InvalidInput) as err:
+        parse_tower(bad)
+    assert err.value.field == "tower.blocks[0].uncertainty.mass_rel_sigma"
+    with pytest.raises(InvalidTower) as err:
+        parse_tower({**COUNTERWEIGHT_TOWER, "table": {"mu": 1}})
+    assert err.value.field == "tower.table.mu"
+
+
+def test_draws_are_counter_based_per_sample_and_stream():
+    from stackcause.noise import BlockUncertainty, PhysicalPrior
+
+    prior = PhysicalPrior((BlockUncertainty(0.2, 0.3, 0.002),) * 3, table_friction=0.5, table_friction_rel_sigma=0.1)
+    masses, frictions, sizes = np.array([0.1, 0.2, 0.3]), np.array([0.5, 0.5, 0.8]), np.full((3, 3), 0.05)
+    whole = prior.draw(7, np.arange(6), masses, frictions, sizes)
+    part = prior.draw(7, np.array([4, 2]), masses, frictions, sizes)
+    for name in whole.FIELDS:
+        np.testing.assert_array_equal(getattr(part, name), getattr(whole, name)[[4, 2]])
+    assert (whole.mass_kg > 0).all() and np.abs(whole.com_offset_m).max() <= 0.4 * 0.05
+    # each variable has its own stream: the masses do not move when the friction prior changes
+    other = PhysicalPrior((BlockUncertainty(0.2, 0.0, 0.0),) * 3).draw(7, np.arange(6), masses, frictions, sizes)
+    np.testing.assert_array_equal(other.mass_kg, whole.mass_kg)
+    assert other.friction is None and other.com_offset_m is None and other.table_friction is None
+    assert PhysicalPrior((BlockUncertainty(),) * 3).draw(7, np.arange(6), masses, frictions, sizes) is None
+
+
+@pytest.mark.farm
+def test_a_stability_query_over_uncertain_masses_on_the_farm_matches_the_in_process_reference():
+    from stackcause.client import Client
+    from stackcause.coordinator.embedded import EmbeddedFarm
+    from stackcause.coordinator.local import run_plan
+    from stackcause.coordinator.plans import StabilityPlan
+    from stackcause.coordinator.requests import Limits, parse_stability
+    from stackcause.errors import StackcauseError
+
+    request = {"tower": COUNTERWEIGHT_TOWER, "samples": 30, "seed": 4,
+               "sensor_noise": {"sigma_x_m": 0.0, "sigma_y_m": 0.0, "sigma_yaw_rad": 0.0}}
+    with create_backend("mujoco") as engine:
+        local = run_plan(StabilityPlan(parse_stability(request, Limits())), engine)
+    with EmbeddedFarm(workers=2, backend="mujoco") as farm, Client(farm.endpoint) as client:
+        remote = client.stability(COUNTERWEIGHT_TOWER, samples=30, seed=4, sensor_sigma_m=0.0)
+        plain = client.stability(COUNTERWEIGHT_TOWER, samples=30, seed=4, sensor_sigma_m=0.0,
+                                 physical={"mass_rel_sigma": 0.0})
+        with pytest.raises(StackcauseError) as err:  # a placement would ignore the prior: refused instead
+            client.placement(COUNTERWEIGHT_TOWER, {"size": [0.03, 0.03, 0.03], "mass": 0.05}, grid=2,
+                             samples_per_candidate=5)
+    assert "uncertainty" in str(err.value)
+    # The beam and weight's centre of mass passes the cube's edge when the weight is under 1/30 kg:
+    # P(0.1 kg * exp(N(0, 1)) < 1/30 kg) = P(N < -1.10) = 0.14.
+    assert not remote["deterministic"] and 0.6 < remote["p_stable"] < 0.97
+    assert remote["p_stable"] == local["p_stable"] and remote["stood"] == local["stood"]
+    assert remote["physical"]["blocks"][2]["mass_rel_sigma"] == 1.0
+    assert plain["deterministic"] and plain["p_stable"] == 1.0  # the request's prior replaces the file's

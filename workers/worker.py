@@ -150,7 +150,10 @@ class Worker:
             return
         t0 = time.perf_counter()
         try:
-            outcomes = backend.simulate(job.scene, job.poses, job.settings)
+            if job.parameters is not None:
+                outcomes = backend.simulate(job.scene, job.poses, job.settings, job.parameters)
+            else:
+                outcomes = backend.simulate(job.scene, job.poses, job.settings)
         except StackcauseError as exc:
             query.reply_err(protocol.encode_message(exc.to_wire()))
             return
