@@ -16,7 +16,6 @@ from typing import Any, Protocol
 import numpy as np
 
 from stackcause import stats
-from stackcause.noise import sample_true_states
 from stackcause.physics import RolloutOutcomes, RolloutParameters, Scene, SimSettings
 
 from .requests import StabilityRequest
@@ -85,7 +84,8 @@ class StabilityPlan:
         self.backend = request.backend
         self.job_rollouts = max(1, int(job_rollouts))
         self.window = max(1, int(window))
-        self.deterministic = request.sensor_noise.is_zero and request.physical.is_zero
+        self.deterministic = (request.sensor_noise.is_zero and request.physical.is_zero
+                              and request.tower_prior.is_flat)
         self.samples = 1 if self.deterministic else request.samples
         self._chunks = math.ceil(self.samples / self.job_rollouts)
         self._planned = 0  # chunks handed out so far, in order
@@ -103,7 +103,7 @@ class StabilityPlan:
             key = self._planned
             lo = key * self.job_rollouts
             idx = np.arange(lo, min(lo + self.job_rollouts, self.samples))
-            poses = sample_true_states(tower.poses, tower.sizes, req.sensor_noise, req.seed, idx)
+            poses = req.tower_prior.sample(tower.poses, tower.sizes, req.sensor_noise, req.seed, idx)
             params = req.physical.draw(req.seed, idx, tower.masses, np.array([b.friction for b in tower.blocks]),
                                        tower.sizes)
             jobs.append(RolloutJob(key, tower.scene, poses, req.settings, tag=idx, parameters=params))
@@ -152,6 +152,8 @@ class StabilityPlan:
             "seed": req.seed,
             "sensor_noise": req.sensor_noise.to_dict(),
             **({} if req.physical.is_zero else {"physical": req.physical.to_dict()}),
+            **({} if req.tower_prior.is_flat else {"tower_prior": req.tower_prior.to_dict()}),
+            **({"fell_samples": [int(i) for i in np.flatnonzero(self._fell)]} if req.report_outcomes else {}),
             "blocks": [
                 {"name": b.name, "p_fell": float(self._block_fell[:, i].mean())} for i, b in enumerate(req.tower.blocks)
             ],

@@ -14,7 +14,7 @@ from typing import Any
 from stackcause import defaults
 from stackcause.conditioning import ConditionedTower, Tolerances, condition_observation
 from stackcause.errors import InvalidInput, LimitExceeded
-from stackcause.noise import PhysicalPrior, SensorNoise
+from stackcause.noise import PhysicalPrior, SensorNoise, TowerPrior
 from stackcause.physics import SimSettings
 from stackcause.tower import MAX_BLOCKS, Tower, parse_tower
 
@@ -55,6 +55,8 @@ class StabilityRequest:
     observation: ConditionedTower | None = None  # what conditioning changed to get ``tower``
     physics_only: bool = False  # simulate every outcome, certify none (coordinator/certify.py)
     physical: PhysicalPrior = field(default_factory=PhysicalPrior)  # physical-parameter uncertainty (physical_field)
+    tower_prior: TowerPrior = field(default_factory=TowerPrior)  # p(S0): flat, or Gaussian (learned) columns
+    report_outcomes: bool = False  # the answer lists the samples that fell (for ensembles: stackcause.ensemble)
 
 
 def bool_field(data: dict[str, Any], name: str, default: bool) -> bool:
@@ -166,7 +168,7 @@ def physical_field(data: dict[str, Any], tower: Tower) -> PhysicalPrior:
 def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
     data = check_fields(
         data, {"v", "tower", "conditioning", "samples", "seed", "sensor_noise", "backend", "settings", "physics_only",
-               "physical"},
+               "physical", "tower_prior", "report_outcomes"},
         {"tower"},
     )
     observation = observation_field(data, limits, allow_physical=True)
@@ -180,4 +182,6 @@ def parse_stability(data: Any, limits: Limits) -> StabilityRequest:
         settings=settings_field(data),
         physics_only=bool_field(data, "physics_only", False),
         physical=physical_field(data, observation.tower),
+        tower_prior=TowerPrior.from_dict(data.get("tower_prior"), "tower_prior"),
+        report_outcomes=bool_field(data, "report_outcomes", False),
     )

@@ -155,6 +155,19 @@ class Client:
             request["backend"] = backend
         return self.query("explain", request, progress=progress)
 
+    def stability_ensemble(self, tower: Tower | dict[str, Any] | str | Path, backends: list[str],
+                           **options: Any) -> dict[str, Any]:
+        """The same stability query on each of ``backends`` (the same seed, so the same samples), compared
+        sample by sample (:func:`stackcause.ensemble.compare`): per-backend estimates and where they disagree.
+        ``options`` as :meth:`stability`; every outcome is simulated (``physics_only``)."""
+        from stackcause.ensemble import compare
+
+        answers = {b: self.stability(tower, backend=b, report_outcomes=True, physics_only=True, **options)
+                   for b in backends}
+        out = compare(answers)
+        out["answers"] = {b: {k: v for k, v in a.items() if k != "fell_samples"} for b, a in answers.items()}
+        return out
+
     def placement(
         self,
         tower: Tower | dict[str, Any] | str | Path,

@@ -287,3 +287,114 @@ class PhysicalPrior:
         if rel and table is None:
             raise InvalidInput("needs table_friction (the median it varies about)", field=f"{field}.table_friction_rel_sigma")
         return cls((block,) * n_blocks, table, rel)
+
+
+# --- the prior over the true tower ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TowerPrior:
+    """p(S0), the prior over the true tower's block positions, before the observation.
+
+    ``flat`` (the default): every position equally likely, so the belief is the sensor noise's Gaussian
+    about the observation (:func:`sample_true_states`). ``gaussian``: the first block's x, y is
+    N(``base_xy_m``, ``base_sigma_m``^2) and each later block's x, y offset from the block listed before it
+    N(0, ``level_sigma_m``^2), independently per axis: a prior of columns, learned from observed towers of
+    the same population with :meth:`learn`. With Gaussian sensor noise the belief is then Gaussian too
+    (:meth:`sample`), drawn from the same counter-based stream as the flat belief. Yaw keeps the flat prior.
+    """
+
+    kind: str = "flat"
+    base_xy_m: tuple[float, float] = (0.0, 0.0)
+    base_sigma_m: float = 0.0
+    level_sigma_m: float = 0.0
+
+    KINDS = ("flat", "gaussian")
+    MIN_SIGMA_M = 1e-5  # a prior sigma of 0 ("the base is exactly here") is kept finite at 10 um
+
+    @property
+    def is_flat(self) -> bool:
+        return self.kind == "flat"
+
+    def to_dict(self) -> dict[str, Any]:
+        if self.is_flat:
+            return {"kind": "flat"}
+        return {"kind": self.kind, "base_xy_m": list(self.base_xy_m), "base_sigma_m": self.base_sigma_m,
+                "level_sigma_m": self.level_sigma_m}
+
+    @classmethod
+    def from_dict(cls, data: Any, field: str) -> "TowerPrior":
+        if data is None:
+            return cls()
+        names = ("kind", "base_xy_m", "base_sigma_m", "level_sigma_m")
+        if not isinstance(data, dict):
+            raise InvalidInput(f"must be an object with {', '.join(names)}", field=field)
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise InvalidInput(f"unknown field {unknown[0]!r} (allowed: {', '.join(names)})", field=f"{field}.{unknown[0]}")
+        kind = data.get("kind", "gaussian")
+        if kind not in cls.KINDS:
+            raise InvalidInput(f"must be one of {', '.join(cls.KINDS)}, got {kind!r}", field=f"{field}.kind")
+        if kind == "flat":
+            return cls()
+        base = data.get("base_xy_m", [0.0, 0.0])
+        if (not isinstance(base, list) or len(base) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= 100
+                           for v in base)):
+            raise InvalidInput("must be [x, y] in metres within 100 m", field=f"{field}.base_xy_m")
+        for name in ("base_sigma_m", "level_sigma_m"):
+            if name not in data:
+                raise InvalidInput(f"missing required field {name!r}", field=f"{field}.{name}")
+        return cls("gaussian", (float(base[0]), float(base[1])), _sigma(data, "base_sigma_m", 1.0, field),
+                   _sigma(data, "level_sigma_m", 1.0, field))
+
+    @classmethod
+    def learn(cls, observed_xy: list[np.ndarray], sensor_sigma_m: float) -> "TowerPrior":
+        """The Gaussian prior from observed towers of the population: each an (n, 2) array of the blocks'
+        observed x, y, bottom to top, each seen with N(0, ``sensor_sigma_m``^2) noise per axis. The noise is
+        taken out of the spreads: var(base) = var(seen base) - sigma^2, var(level) = E[seen offset^2] -
+        2 sigma^2 (an offset is the difference of two noisy positions), each at least (10 um)^2."""
+        bases = np.array([np.asarray(t, dtype=float)[0] for t in observed_xy])
+        offsets = np.concatenate([np.diff(np.asarray(t, dtype=float), axis=0) for t in observed_xy if len(t) > 1])
+        s2 = float(sensor_sigma_m) ** 2
+        base_var = max(float(np.mean(np.var(bases, axis=0))) - s2, cls.MIN_SIGMA_M ** 2)
+        level_var = max(float(np.mean(offsets ** 2)) - 2 * s2, cls.MIN_SIGMA_M ** 2)
+        mean = bases.mean(axis=0)
+        return cls("gaussian", (float(mean[0]), float(mean[1])), math.sqrt(base_var), math.sqrt(level_var))
+
+    def posterior(self, observed_xy: np.ndarray, sigma_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """The belief's mean (n, 2) and the Cholesky factor L (n, n) of its precision per axis
+        (Lambda = I / sigma^2 + e0 e0^T / base^2 + D^T D / level^2, D the differences of consecutive blocks)."""
+        z = np.asarray(observed_xy, dtype=float)
+        n = z.shape[0]
+        b2 = max(self.base_sigma_m, self.MIN_SIGMA_M) ** 2
+        l2 = max(self.level_sigma_m, self.MIN_SIGMA_M) ** 2
+        s2 = max(float(sigma_m), self.MIN_SIGMA_M) ** 2
+        diff = np.diff(np.eye(n), axis=0)
+        precision = np.eye(n) / s2 + diff.T @ diff / l2
+        precision[0, 0] += 1.0 / b2
+        rhs = z / s2
+        rhs[0] += np.asarray(self.base_xy_m) / b2
+        mean = np.linalg.solve(precision, rhs)
+        return mean, np.linalg.cholesky(precision)
+
+    def sample(self, observed_poses: np.ndarray, sizes: np.ndarray, sensor: PlanarNoise, seed: int,
+               sample_indices: np.ndarray) -> np.ndarray:
+        """Samples of S0 given the observation under this prior, ``(N, n, 7)`` poses settled like
+        :func:`sample_true_states` (which this is, for the flat prior)."""
+        if self.is_flat:
+            return sample_true_states(observed_poses, sizes, sensor, seed, sample_indices)
+        idx = np.asarray(sample_indices)
+        observed = np.asarray(observed_poses, dtype=float)
+        n = observed.shape[0]
+        sigma = float(np.mean(sensor.sigmas[:2]))
+        mean, chol = self.posterior(observed[:, :2], sigma)
+        eps = normals(seed, SENSOR_STREAM, idx, 3 * n).reshape(-1, n, 3)
+        # x = mean + L^-T eps has covariance (L L^T)^-1 = Lambda^-1
+        dev = np.stack([np.linalg.solve(chol.T, eps[:, :, k].T).T for k in range(2)], axis=-1)
+        poses = np.broadcast_to(observed, (len(idx),) + observed.shape).copy()
+        poses[..., 0:2] = mean[None] + dev
+        if sensor.sigma_yaw_rad:
+            poses[..., 3:7] = geometry.apply_yaw(poses[..., 3:7], eps[..., 2] * sensor.sigma_yaw_rad)
+        beside = geometry.same_level(sizes, observed)
+        return geometry.settle_heights(sizes, poses, beside if beside.any() else None)

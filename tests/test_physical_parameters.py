@@ -188,3 +188,29 @@ def test_a_stability_query_over_uncertain_masses_on_the_farm_matches_the_in_proc
     assert remote["p_stable"] == local["p_stable"] and remote["stood"] == local["stood"]
     assert remote["physical"]["blocks"][2]["mass_rel_sigma"] == 1.0
     assert plain["deterministic"] and plain["p_stable"] == 1.0  # the request's prior replaces the file's
+
+
+@pytest.mark.farm
+def test_an_ensemble_runs_the_same_samples_on_both_engines_and_reports_where_they_disagree():
+    from stackcause.client import Client
+    from stackcause.coordinator.embedded import EmbeddedFarm
+    from stackcause.ensemble import compare
+
+    kw = dict(samples=12, seed=2, sensor_sigma_m=0.002, physical={"mass_rel_sigma": 1.0})
+    with EmbeddedFarm(workers=1, backend="mujoco") as farm, Client(farm.endpoint) as client:
+        farm.add_worker(backend="pybullet")
+        assert farm.service.wait_for_workers(1, "pybullet", timeout_s=60)
+        out = client.stability_ensemble(COUNTERWEIGHT_TOWER, ["mujoco", "pybullet"], **kw)
+        alone = {b: client.stability(COUNTERWEIGHT_TOWER, backend=b, report_outcomes=True, physics_only=True, **kw)
+                 for b in ("mujoco", "pybullet")}
+    assert set(out["backends"]) == {"mujoco", "pybullet"} and out["samples"] == 12
+    (pair,) = out["disagreement"]
+    assert pair["agree"] + pair["only_first_fell"] + pair["only_second_fell"] == 12
+    for b, ans in alone.items():  # the ensemble's members are the plain queries of the same seed
+        assert out["backends"][b]["stood"] == 12 - len(ans["fell_samples"]) == out["answers"][b]["stood"]
+        assert ans["rollouts"] == 12
+    # the light-weight samples fall on both engines: the same samples, so mostly the same verdicts
+    assert set(alone["mujoco"]["fell_samples"]) & set(alone["pybullet"]["fell_samples"])
+    assert out["disagreeing_samples"] == len(set(alone["mujoco"]["fell_samples"]) ^ set(alone["pybullet"]["fell_samples"]))
+    with pytest.raises(ValueError, match="same samples"):
+        compare({"x": {**alone["mujoco"], "seed": 3}, "y": alone["pybullet"]})
