@@ -90,7 +90,56 @@ def prediction_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
                                  "p_value": sign_test_p(wins, losses)},
         "rollouts_per_prediction": float(np.mean(rollouts)) if rollouts else float("nan"),
         "seconds_per_prediction": float(np.mean([r["decision_s"] for r in records])) if records else float("nan"),
+        **baseline_metrics(records, model_right, rule),
     }
+
+
+def baseline_metrics(records: Sequence[dict[str, Any]], model_right: Sequence[bool],
+                     rule: Sequence[float]) -> dict[str, Any]:
+    """The Bayes limit, the static rule on the model's belief and the calibrated static rule beside the model
+    (records from :func:`stackcause.evaluation.plan.run_predictions` with ``predict_baselines``); the share of
+    the static rule's gap to the Bayes limit that the model closes; engine ensembles' disagreement."""
+    out: dict[str, Any] = {}
+    y = [r["stood"] for r in records]
+    if records and all("bayes_p" in r for r in records):
+        pb = np.array([r["bayes_p"] for r in records], dtype=float)
+        ok = np.isfinite(pb)
+        p_model = np.array([r["p_stable"] for r in records])
+        rule_acc, model_acc = accuracy(rule, y), accuracy(p_model, y)
+        rule_brier, model_brier = brier_score(rule, y), brier_score(p_model, y)
+        bayes_acc = float(np.mean(np.maximum(pb[ok], 1 - pb[ok])))
+        bayes_brier = float(np.mean(pb[ok] * (1 - pb[ok])))
+        out["bayes"] = {
+            "expected_accuracy": bayes_acc, "expected_brier": bayes_brier,
+            "accuracy": accuracy(pb[ok], np.array(y)[ok]), "brier": brier_score(pb[ok], np.array(y)[ok]),
+            "towers": int(ok.sum()), "median_ess": float(np.median([r["bayes_ess"] for r in records])),
+        }
+        out["gap_closed"] = {
+            "accuracy": (model_acc - rule_acc) / (bayes_acc - rule_acc) if bayes_acc != rule_acc else float("nan"),
+            "brier": (rule_brier - model_brier) / (rule_brier - bayes_brier) if rule_brier != bayes_brier else float("nan"),
+        }
+        for name, key in (("static_belief", "static_belief_p"), ("calibrated_rule", "calibrated_rule_p")):
+            p = [r[key] for r in records]
+            right = [(pi >= 0.5) == bool(yi) for pi, yi in zip(p, y)]
+            wins = sum(a and not b for a, b in zip(model_right, right))
+            losses = sum(b and not a for a, b in zip(model_right, right))
+            out[name] = {"accuracy": accuracy(p, y), "accuracy_ci": list(stats.wilson_interval(sum(right), len(y))),
+                         "brier": brier_score(p, y),
+                         "model_vs": {"only_model_right": wins, "only_other_right": losses,
+                                      "p_value": sign_test_p(wins, losses)}}
+        if "calibrated_rule" in records[0]:
+            out["calibrated_rule"]["fit"] = records[0]["calibrated_rule"]
+    if records and all("ensemble" in r for r in records):
+        names = list(records[0]["ensemble"])
+        out["ensemble"] = {
+            "backends": {b: {"accuracy": accuracy([r["ensemble"][b] for r in records], y),
+                             "brier": brier_score([r["ensemble"][b] for r in records], y)} for b in names},
+            "towers_where_verdicts_differ": sum(len({r["ensemble"][b] >= 0.5 for b in names}) > 1 for r in records),
+            "mean_abs_p_difference": float(np.mean([max(r["ensemble"].values()) - min(r["ensemble"].values())
+                                                    for r in records])),
+            "disagreeing_samples": int(sum(r["ensemble_disagreeing_samples"] for r in records)),
+        }
+    return out
 
 
 def sign_test_p(wins: int, losses: int) -> float:

@@ -12,6 +12,7 @@ poses through observation conditioning).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable
 
@@ -21,7 +22,7 @@ from stackcause import equilibrium, geometry
 from stackcause.conditioning import MAX_POSITION_TOLERANCE_M, MAX_TILT_TOLERANCE_DEG, Tolerances, condition_observation
 from stackcause.coordinator.requests import MAX_SEED
 from stackcause.noise import ActuationNoise, SensorNoise, uniforms
-from stackcause.physics import BlockBody, PhysicsBackend, Scene, SimSettings
+from stackcause.physics import BlockBody, PhysicsBackend, RolloutParameters, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_tower
 
 STRATEGIES = ("centroid", "argmax", "centre", "com", "random")
@@ -39,6 +40,10 @@ QUERY_STREAM = "evaluation/query"
 PREDICT_TOWER_STREAM = "evaluation/predict-tower"
 PREDICT_SENSOR_STREAM = "evaluation/predict-sensor"
 PREDICT_QUERY_STREAM = "evaluation/predict-query"
+PRIOR_TOWER_STREAM = "evaluation/prior-tower"
+PRIOR_SENSOR_STREAM = "evaluation/prior-sensor"
+WORLD_MASS_STREAM = "evaluation/world-mass"
+WORLD_FRICTION_STREAM = "evaluation/world-friction"
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,21 @@ class EvalConfig:
     predict_towers: int = 0
     predict_margin_m: tuple[float, float] = (-0.006, 0.006)
     predict_samples: int = 100
+    # beside the model's predictions: the Bayes limit, the static rule on the model's own belief and the
+    # calibrated static rule (evaluation/bayes.py)
+    predict_baselines: bool = True
+    # Mismatch between the model and the world (all off by default: the model knows everything but the noise)
+    model_sensor_scale: float = 1.0  # the model is told sensor sigma x this (0.5, 2: mis-specified noise)
+    perception_bias_m: float = 0.0  # block k of a tower is observed this much x k further along +x (a shear)
+    world_mass_error: float = 0.0  # the world's masses: each block's x (1 + U(-e, e)), fixed per block name
+    world_friction_error: float = 0.0  # likewise its frictions
+    # The model's belief in stability predictions: its prior over the true tower ("flat", or "learned" from
+    # prior_towers observed towers of the population, noise.TowerPrior.learn) and its physical uncertainty
+    # (the stability request's "physical": mass_rel_sigma, friction_rel_sigma, com_sigma_m, ...)
+    model_prior: str = "flat"
+    prior_towers: int = 200
+    model_physical: tuple[tuple[str, float], ...] = ()
+    ensemble: tuple[str, ...] = ()  # predictions on each of these backends on the same samples (an ensemble)
 
     def __post_init__(self) -> None:
         if self.margin_m is not None:
@@ -85,6 +105,14 @@ class EvalConfig:
             raise ValueError(f"blocks must be K..M with 1 <= K <= M, got {lo}..{hi}")
         if self.episodes < 1 or self.place < 1:
             raise ValueError("episodes and place must be at least 1")
+        if self.model_prior not in ("flat", "learned"):
+            raise ValueError(f"model_prior must be flat or learned, got {self.model_prior!r}")
+        if not (0 < self.model_sensor_scale <= 10):
+            raise ValueError("model_sensor_scale must be in (0, 10]")
+        if not (0 <= self.world_mass_error < 1 and 0 <= self.world_friction_error < 1):
+            raise ValueError("world_mass_error and world_friction_error must be in [0, 1)")
+        if len(self.ensemble) == 1:
+            raise ValueError("an ensemble needs at least two backends")
         unknown = [s for s in self.strategies if s not in STRATEGIES]
         if unknown:
             raise ValueError(f"unknown strategy {unknown[0]!r} (known: {', '.join(STRATEGIES)})")
@@ -95,7 +123,14 @@ class EvalConfig:
         d["strategies"] = list(self.strategies)
         d["margin_m"] = list(self.margin_m) if self.margin_m is not None else None
         d["predict_margin_m"] = list(self.predict_margin_m)
+        d["model_physical"] = dict(self.model_physical)
+        d["ensemble"] = list(self.ensemble)
         return d
+
+    @property
+    def model_sensor_sigma_m(self) -> float:
+        """The sensor sigma the model is told (the true one unless mis-specified)."""
+        return self.sensor_sigma_m * self.model_sensor_scale
 
 
 # --- episodes (pure) ----------------------------------------------------------------
@@ -214,6 +249,7 @@ def observe(cfg: EvalConfig, true_tower: Tower, e: int, t: int, stream: str = SE
     poses = true_tower.poses.copy()
     yaw = yaw_of(poses[:, 3:7])
     poses[:, 0:2] += ws[:, 0:2]
+    poses[:, 0] += cfg.perception_bias_m * np.arange(n)  # biased perception: a shear growing with the level
     poses[:, 3:7] = geometry.yaw_quat(yaw + ws[:, 2])
     poses = geometry.settle_heights(true_tower.sizes, poses)
     return parse_tower({"blocks": [b.with_pose(p).to_dict() for b, p in zip(true_tower.blocks, poses)]})
@@ -259,14 +295,39 @@ class World:
     backend: PhysicsBackend
     settings: SimSettings = field(default_factory=lambda: SimSettings(record_final_poses=True))
     rollouts: int = 0
+    # the world's physics off the catalogue's: each block's mass and friction x (1 + U(-e, e)), a factor fixed
+    # per block name and seed (the same block is as heavy at every step); the model is not told
+    mass_error: float = 0.0
+    friction_error: float = 0.0
+    seed: int = 0
+
+    @classmethod
+    def for_config(cls, backend: PhysicsBackend, cfg: EvalConfig) -> "World":
+        """The world of an evaluation: ``backend`` with the configuration's mass and friction errors."""
+        return cls(backend, mass_error=cfg.world_mass_error, friction_error=cfg.world_friction_error, seed=cfg.seed)
 
     @property
     def name(self) -> str:
         return self.backend.name
 
+    def factor(self, stream: str, name: str, error: float) -> float:
+        key = int.from_bytes(hashlib.blake2b(name.encode(), digest_size=4).digest(), "little")
+        return 1.0 + error * (2.0 * float(uniforms(self.seed, stream, np.array([key]), 1)[0, 0]) - 1.0)
+
+    def parameters(self, bodies: tuple[BlockBody, ...]) -> RolloutParameters | None:
+        """The world's own masses and frictions of ``bodies`` (None when it follows the catalogue)."""
+        if not (self.mass_error or self.friction_error):
+            return None
+        mass = np.array([[b.mass_kg * self.factor(WORLD_MASS_STREAM, b.name, self.mass_error) for b in bodies]])
+        friction = np.array([[b.friction * self.factor(WORLD_FRICTION_STREAM, b.name, self.friction_error)
+                              for b in bodies]])
+        return RolloutParameters(mass_kg=mass, friction=friction)
+
     def run(self, tower: Tower, poses: np.ndarray, extra: Block | None = None) -> tuple[bool, np.ndarray, float]:
         bodies = tower.scene.bodies + ((BlockBody(extra.name, extra.size_m, extra.mass_kg, extra.friction),) if extra else ())
-        out = self.backend.simulate(Scene(bodies), np.asarray(poses, dtype=float)[None], self.settings)
+        params = self.parameters(bodies)
+        args = () if params is None else (params,)
+        out = self.backend.simulate(Scene(bodies), np.asarray(poses, dtype=float)[None], self.settings, *args)
         self.rollouts += 1
         assert out.final_poses is not None
         return bool(out.fell[0]), out.final_poses[0], float(out.max_displacement_m[0])

@@ -29,11 +29,14 @@ import numpy as np
 
 from stackcause import equilibrium
 from stackcause.coordinator.requests import MAX_SEED
+from stackcause.noise import TowerPrior
 from stackcause.tower import Block, Tower
 
+from . import bayes
 from .baselines import com_choice, random_choice
 from .metrics import comparisons, metrics, prediction_metrics
-from .model import (GRID_STRATEGIES, PREDICT_QUERY_STREAM, PREDICT_SENSOR_STREAM, PREDICT_TOWER_STREAM, EvalConfig,
+from .model import (GRID_STRATEGIES, PREDICT_QUERY_STREAM, PREDICT_SENSOR_STREAM, PREDICT_TOWER_STREAM,
+                    PRIOR_SENSOR_STREAM, PRIOR_TOWER_STREAM, EvalConfig,
                     Episode, World, _u, actuation_draw, draw_episode, draw_tower, executed_poses, handed_on, observe,
                     query_seed, settle_in_world)
 
@@ -42,13 +45,15 @@ class Model(Protocol):
 
     def stability(self, tower: Any, **kw: Any) -> dict[str, Any]: ...
 
+    def stability_ensemble(self, tower: Any, backends: list[str], **kw: Any) -> dict[str, Any]: ...
+
 
 
 def decide(cfg: EvalConfig, model: Model, strategy: str, observed: Tower, block: Block, e: int, t: int) -> dict[str, Any]:
     """Ask the model for the strategy's placement and its P(stands); returns the placement answer."""
     common = dict(
         threshold=cfg.threshold, samples_per_candidate=cfg.samples_per_candidate,
-        sensor_sigma_m=cfg.sensor_sigma_m, actuation_sigma_m=cfg.actuation_sigma_m,
+        sensor_sigma_m=cfg.model_sensor_sigma_m, actuation_sigma_m=cfg.actuation_sigma_m,
         seed=query_seed(cfg, e, t), backend=cfg.model_backend, given_standing=cfg.given_standing,
     )
     block_dict = {k: v for k, v in block.to_dict().items() if k != "position" and k != "orientation"}
@@ -113,20 +118,51 @@ def run_episode(cfg: EvalConfig, model: Model, world: World, strategy: str, epis
             "completed": completed, "placed": sum(s["stood"] for s in steps), "steps": steps}
 
 
+def learned_prior(cfg: EvalConfig) -> TowerPrior:
+    """The model's prior learned from ``cfg.prior_towers`` observed towers of the prediction population
+    (their own streams, none of them a prediction tower), with the sensor sigma the model is told."""
+    seen = []
+    for i in range(cfg.prior_towers):
+        tower = draw_tower(cfg, PRIOR_TOWER_STREAM, i, cfg.predict_margin_m)
+        seen.append(observe(cfg, tower, i, 0, stream=PRIOR_SENSOR_STREAM).poses[:, :2])
+    return TowerPrior.learn(seen, cfg.model_sensor_sigma_m)
+
+
 def run_predictions(cfg: EvalConfig, model: Model, world: World,
                     log: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
-    """Stability prediction on ``cfg.predict_towers`` drawn towers: model P(stands | z0) against the world."""
+    """Stability prediction on ``cfg.predict_towers`` drawn towers: model P(stands | z0) against the world.
+
+    Beside the model (``predict_baselines``): the static rule on the observation, the Bayes-optimal
+    P(stands | z0) under the generator's prior, the static rule on the model's own belief and the calibrated
+    static rule (evaluation/bayes.py). With ``cfg.ensemble`` the model's query runs on each of those backends
+    on the same samples and the record keeps each one's P and their disagreement."""
+    if cfg.predict_towers == 0:
+        return []
+    sigma = cfg.model_sensor_sigma_m
+    options: dict[str, Any] = {}
+    if cfg.model_prior == "learned":
+        options["tower_prior"] = learned_prior(cfg).to_dict()
+    if cfg.model_physical:
+        options["physical"] = dict(cfg.model_physical)
+    calibrated = bayes.calibrate_static_rule(cfg, cfg.sensor_sigma_m) if cfg.predict_baselines else None
     out = []
     for i in range(cfg.predict_towers):
         tower = draw_tower(cfg, PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)
         fell, _, disp = world.run(tower, tower.poses)
         observed = observe(cfg, tower, i, 0, stream=PREDICT_SENSOR_STREAM)
+        seed = int(_u(cfg, PREDICT_QUERY_STREAM, i, 1)[0] * (MAX_SEED - 1))
         began = time.monotonic()
-        answer = model.stability(observed, samples=cfg.predict_samples, sensor_sigma_m=cfg.sensor_sigma_m,
-                                 seed=int(_u(cfg, PREDICT_QUERY_STREAM, i, 1)[0] * (MAX_SEED - 1)),
-                                 backend=cfg.model_backend)
+        ensemble = None
+        if cfg.ensemble:
+            ensemble = model.stability_ensemble(observed, list(cfg.ensemble), samples=cfg.predict_samples,
+                                                sensor_sigma_m=sigma, seed=seed, **options)
+            answer = ensemble["answers"][cfg.ensemble[0]]
+        else:
+            answer = model.stability(observed, samples=cfg.predict_samples, sensor_sigma_m=sigma, seed=seed,
+                                     backend=cfg.model_backend, **options)
+        decision_s = time.monotonic() - began
         observed_margin = equilibrium.static_margin(observed)
-        out.append({
+        rec: dict[str, Any] = {
             "tower": i,
             "blocks": tower.n_blocks,
             "static_margin_m": equilibrium.static_margin(tower),
@@ -135,12 +171,25 @@ def run_predictions(cfg: EvalConfig, model: Model, world: World,
             "p_stable": float(answer["p_stable"]),
             "ci": [float(v) for v in answer["ci"]],
             "rollouts": int(answer["rollouts"]),
-            "decision_s": time.monotonic() - began,
+            "decision_s": decision_s,
             "stood": not fell,
             "max_displacement_m": disp,
-        })
+        }
+        if ensemble is not None:
+            rec["ensemble"] = {b: v["p_stable"] for b, v in ensemble["backends"].items()}
+            rec["ensemble_disagreeing_samples"] = ensemble["disagreeing_samples"]
+        if cfg.predict_baselines:
+            b = bayes.bayes_probability(cfg, observed, cfg.sensor_sigma_m, i)
+            rec["bayes_p"], rec["bayes_ess"] = b["p"], b["ess"]
+            rec["static_belief_p"] = bayes.static_belief_probability(observed, sigma, seed, cfg.predict_samples)
+            rec["calibrated_rule_p"] = calibrated.probability(observed_margin)  # type: ignore[union-attr]
+        out.append(rec)
         if log and (i + 1) % 10 == 0:
             log(f"prediction: {i + 1}/{cfg.predict_towers} towers")
+    if calibrated is not None:
+        out[0]["calibrated_rule"] = calibrated.to_dict()
+    if "tower_prior" in options:
+        out[0]["tower_prior"] = options["tower_prior"]
     return out
 
 

@@ -36,7 +36,25 @@ def prediction_line(results: dict[str, Any]) -> str:
     return (f"stability prediction on {m['towers']} towers (static margin {cfg['predict_margin_m'][0] * 1000:g}.."
             f"{cfg['predict_margin_m'][1] * 1000:g} mm, {m['stood']} stood in the world): model accuracy "
             f"{m['accuracy']:.2f} [{lo:.2f}, {hi:.2f}], Brier {m['brier']:.3f}; static rule on the observation "
-            f"{m['static_rule_accuracy']:.2f} [{rlo:.2f}, {rhi:.2f}], Brier {m['static_rule_brier']:.3f}")
+            f"{m['static_rule_accuracy']:.2f} [{rlo:.2f}, {rhi:.2f}], Brier {m['static_rule_brier']:.3f}"
+            + baselines_line(m))
+
+
+def baselines_line(m: dict[str, Any]) -> str:
+    """The Bayes limit, the other static predictors and the share of the rule's gap closed, as text."""
+    out = ""
+    if "bayes" in m:
+        b, g = m["bayes"], m["gap_closed"]
+        out += (f"; Bayes limit accuracy {b['expected_accuracy']:.3f}, Brier {b['expected_brier']:.3f}; "
+                f"static rule on the model's belief {m['static_belief']['accuracy']:.2f} (Brier "
+                f"{m['static_belief']['brier']:.3f}); calibrated static rule {m['calibrated_rule']['accuracy']:.2f} "
+                f"(Brier {m['calibrated_rule']['brier']:.3f}); the model closes {g['accuracy']:.2f} of the rule's "
+                f"accuracy gap to the Bayes limit and {g['brier']:.2f} of its Brier gap")
+    if "ensemble" in m:
+        e = m["ensemble"]
+        out += ("; ensemble " + ", ".join(f"{k} {v['accuracy']:.2f} (Brier {v['brier']:.3f})" for k, v in e["backends"].items())
+                + f", verdicts differ on {e['towers_where_verdicts_differ']} towers, {e['disagreeing_samples']} samples")
+    return out
 
 
 def prediction_table(m: dict[str, Any]) -> str:
@@ -50,10 +68,49 @@ def prediction_table(m: dict[str, Any]) -> str:
         f"{m['brier']:.3f} | {m['rollouts_per_prediction']:.0f} | {m['seconds_per_prediction']:.2f} |",
         f"| static rule on the observation | {m['towers']} ({m['stood']}) | {m['static_rule_accuracy']:.2f} "
         f"[{rlo:.2f}, {rhi:.2f}] | {m['static_rule_brier']:.3f} | 0 | 0 |",
+        *baseline_rows(m),
         "",
         f"Paired: only the model right on {vs['only_model_right']} towers, only the static rule on "
         f"{vs['only_rule_right']} (exact sign test p = {vs['p_value']:.3g}).",
+        *baseline_notes(m),
     ])
+
+
+def baseline_rows(m: dict[str, Any]) -> list[str]:
+    if "bayes" not in m:
+        return []
+    b, sb, cr = m["bayes"], m["static_belief"], m["calibrated_rule"]
+    fit = cr.get("fit", {})
+    return [
+        f"| static rule on the model's belief (no simulator) | {m['towers']} | {sb['accuracy']:.2f} "
+        f"[{sb['accuracy_ci'][0]:.2f}, {sb['accuracy_ci'][1]:.2f}] | {sb['brier']:.3f} | 0 | - |",
+        f"| calibrated static rule (2 parameters, fitted on {fit.get('towers', '?')} other towers) | {m['towers']} | "
+        f"{cr['accuracy']:.2f} [{cr['accuracy_ci'][0]:.2f}, {cr['accuracy_ci'][1]:.2f}] | {cr['brier']:.3f} | 0 | 0 |",
+        f"| Bayes-optimal under the generator's prior (expected) | {b['towers']} | {b['expected_accuracy']:.3f} | "
+        f"{b['expected_brier']:.3f} | - | - |",
+        f"| Bayes-optimal, on these towers | {b['towers']} | {b['accuracy']:.2f} | {b['brier']:.3f} | - | - |",
+    ]
+
+
+def baseline_notes(m: dict[str, Any]) -> list[str]:
+    out = []
+    if "bayes" in m:
+        g, sb, cr = m["gap_closed"], m["static_belief"]["model_vs"], m["calibrated_rule"]["model_vs"]
+        out += ["",
+                f"Gap closed: of the static rule's distance to the Bayes limit the model closes {g['accuracy']:.2f} in "
+                f"accuracy and {g['brier']:.2f} in Brier score (1: at the limit; 0: no better than the rule; negative: "
+                f"worse). Paired against the static rule on its own belief: only the model right on "
+                f"{sb['only_model_right']}, only the belief's static rule on {sb['only_other_right']} (p = "
+                f"{sb['p_value']:.3g}); against the calibrated rule {cr['only_model_right']} / {cr['only_other_right']} "
+                f"(p = {cr['p_value']:.3g}). Importance sampling's median effective sample size per tower: "
+                f"{m['bayes']['median_ess']:.0f}."]
+    if "ensemble" in m:
+        e = m["ensemble"]
+        out += ["", "Engine ensemble (the same samples on each): " + "; ".join(
+            f"{k} accuracy {v['accuracy']:.2f}, Brier {v['brier']:.3f}" for k, v in e["backends"].items())
+            + f"; verdicts at 0.5 differ on {e['towers_where_verdicts_differ']} towers, the mean |P difference| is "
+              f"{e['mean_abs_p_difference']:.3f}, {e['disagreeing_samples']} samples fell on one engine only."]
+    return out
 
 
 def metrics_table(m: dict[str, dict[str, Any]]) -> str:

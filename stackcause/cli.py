@@ -195,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep-episodes", type=int, default=None, metavar="N", help="episodes per sweep point (default --episodes)")
     p.add_argument("--examples", type=int, default=2, help="with --report: example episodes with heatmaps (default 2)")
     _farm_arguments(p)
+    _add_evaluation_mismatch_flags(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("worker", help="run a worker process that serves rollout jobs")
@@ -368,6 +369,10 @@ def _client(args: argparse.Namespace) -> Iterator[Any]:
 
     backend = args.backend or defaults.BACKEND
     with EmbeddedFarm(workers=args.workers, backend=backend) as farm:
+        for other in getattr(args, "extra_backends", ()):  # an ensemble's other engines: a worker each
+            farm.add_worker(backend=other)
+            if farm.service is not None and not farm.service.wait_for_workers(1, other, 60.0):
+                raise StackcauseError(f"no {other} worker joined the embedded farm", field="ensemble")
         with Client(farm.endpoint, timeout_s=args.timeout) as client:
             yield client
 
@@ -813,10 +818,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             grid=args.grid, samples_per_candidate=args.samples_per_candidate, threshold=args.threshold,
             given_standing=args.given_standing, predict_towers=args.predict_towers,
             predict_margin_m=(float(p_lo), float(p_hi or p_lo)), predict_samples=args.predict_samples,
+            **_evaluation_mismatch(args),
         )
     except ValueError as exc:
         raise StackcauseError(f"evaluate: {exc}", field="evaluate") from None
     args.backend = cfg.model_backend  # the embedded farm's workers run the model's backend
+    args.extra_backends = [b for b in dict.fromkeys(cfg.ensemble) if b != cfg.model_backend]
     if args.report is not None and not pictures_available():
         raise StackcauseError(f"--report draws plots with matplotlib, which is not installed; {PLOTS_HINT}",
                               field="report")
@@ -835,7 +842,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     log = _evaluation_log(clock, say)
     quiet = _evaluation_log(clock, lambda line: None, say_eta=say)
     with create_backend(cfg.world_backend) as backend, _client(args) as client:
-        world = ev.World(backend)
+        world = ev.World.for_config(backend, cfg)
         clock.start("stability predictions" if cfg.predict_towers else "episode runs", time.monotonic())
         results = ev.run_evaluation(cfg, client, world, examples=args.examples if args.report else 0, log=log)
         sweep: list[dict[str, Any]] = []
@@ -848,11 +855,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 point = dataclasses.replace(cfg, episodes=args.sweep_episodes or cfg.episodes, predict_towers=0,
                                             **{axis: sigma})
                 say(f"sweep: {axis} = {sigma:g}")
-                sweep.append(ev.run_evaluation(point, client, ev.World(backend), log=quiet))
+                sweep.append(ev.run_evaluation(point, client, ev.World.for_config(backend, point), log=quiet))
             for sigma in prediction_points:
                 say(f"prediction sweep: sensor_sigma_m = {sigma:g}")
                 point = dataclasses.replace(cfg, sensor_sigma_m=sigma)
-                predictions = ev.run_predictions(point, client, ev.World(backend), log=quiet)
+                predictions = ev.run_predictions(point, client, ev.World.for_config(backend, point), log=quiet)
                 prediction_sweep.append({"sensor_sigma_m": sigma, "metrics": ev.prediction_metrics(predictions)})
     if args.report is not None:
         command = "stackcause evaluate " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else None
@@ -867,6 +874,44 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if "report" in results:
             print(f"report: {results['report']}")
     return 0
+
+
+def _evaluation_mismatch(args: argparse.Namespace) -> dict[str, Any]:
+    """The evaluate flags of issue 16: mismatch conditions, the model's prior and physical uncertainty,
+    ensembles and the predictions' baselines, as EvalConfig fields."""
+    physical = tuple((name, value) for name, value in (("mass_rel_sigma", args.model_mass_sigma),
+                                                       ("friction_rel_sigma", args.model_friction_sigma),
+                                                       ("com_sigma_m", args.model_com_sigma)) if value)
+    return dict(model_sensor_scale=args.model_sensor_scale, perception_bias_m=args.perception_bias,
+                world_mass_error=args.world_mass_error, world_friction_error=args.world_friction_error,
+                model_prior=args.model_prior, prior_towers=args.prior_towers, model_physical=physical,
+                ensemble=tuple(args.ensemble or ()), predict_baselines=args.predict_baselines)
+
+
+def _add_evaluation_mismatch_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("model mismatch, priors, ensembles (docs/evaluation.md)")
+    g.add_argument("--model-sensor-scale", type=float, default=1.0, metavar="X",
+                   help="the model is told the sensor sigma times X (0.5, 2: mis-specified noise; default 1)")
+    g.add_argument("--perception-bias", type=float, default=0.0, metavar="METRES",
+                   help="biased perception: block k observed k x METRES further along +x (default 0)")
+    g.add_argument("--world-mass-error", type=float, default=0.0, metavar="E",
+                   help="the world's masses: each block's x (1 + U(-E, E)), unknown to the model (default 0)")
+    g.add_argument("--world-friction-error", type=float, default=0.0, metavar="E",
+                   help="the world's frictions likewise (default 0)")
+    g.add_argument("--model-prior", choices=("flat", "learned"), default="flat",
+                   help="the model's prior over the true tower in predictions: flat, or learned from "
+                        "--prior-towers observed towers of the population (default flat)")
+    g.add_argument("--prior-towers", type=int, default=200, metavar="N", help="towers the prior is learned from")
+    g.add_argument("--model-mass-sigma", type=float, default=0.0, metavar="S",
+                   help="predictions: the model's log-normal mass uncertainty per block (default 0)")
+    g.add_argument("--model-friction-sigma", type=float, default=0.0, metavar="S",
+                   help="predictions: the model's log-normal friction uncertainty per block (default 0)")
+    g.add_argument("--model-com-sigma", type=float, default=0.0, metavar="METRES",
+                   help="predictions: the model's centre-of-mass uncertainty per block (default 0)")
+    g.add_argument("--ensemble", nargs="+", default=None, metavar="BACKEND",
+                   help="predictions on each of these backends on the same samples (e.g. mujoco pybullet)")
+    g.add_argument("--no-predict-baselines", dest="predict_baselines", action="store_false",
+                   help="skip the Bayes limit, the static rule on the belief and the calibrated static rule")
 
 
 def _evaluation_log(clock: "WorkEstimate", say: Callable[[str], None],
