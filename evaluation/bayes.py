@@ -74,7 +74,8 @@ def log_prior(cfg: EvalConfig, tower: Tower, xy: np.ndarray, margin: np.ndarray)
     step = SLOPE_STEP * np.maximum(r, 1e-9)
     moved = xy.copy()
     moved[:, 1:, :] = np.cumsum((offsets * (1 + step / np.maximum(r, 1e-300))[:, None, None]), axis=1)
-    slope = (margins_of(tower, moved) - margin) / step
+    with np.errstate(invalid="ignore"):  # -inf - -inf where both states are off the generator's support
+        slope = (margins_of(tower, moved) - margin) / step
     ok = (margin >= lo) & (margin <= hi) & (slope < 0) & (r > 0) & np.isfinite(slope)
     out = np.full(len(xy), -np.inf)
     out[ok] = dim * np.log(rho_max[ok]) - (dim - 1) * np.log(r[ok]) + np.log(-slope[ok])
@@ -132,7 +133,8 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, iterations: int = 50) -> tuple[fl
     X = np.stack([xs, np.ones_like(xs)], axis=1)
     beta = np.zeros(2)
     for _ in range(iterations):
-        p = 1.0 / (1.0 + np.exp(-(X @ beta)))
+        with np.errstate(over="ignore"):
+            p = 1.0 / (1.0 + np.exp(-(X @ beta)))
         grad = X.T @ (np.asarray(y, dtype=float) - p) - 1e-6 * beta
         hess = (X * (p * (1 - p))[:, None]).T @ X + 1e-6 * np.eye(2)
         delta = np.linalg.solve(hess, grad)
@@ -142,7 +144,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, iterations: int = 50) -> tuple[fl
     return float(beta[0] / scale), float(beta[1])
 
 
-def calibrate_static_rule(cfg: EvalConfig, sigma_m: float, towers: int = 400) -> CalibratedRule:
+def calibrate_static_rule(cfg: EvalConfig, sigma_m: float, towers: int = 100) -> CalibratedRule:
     """Fit the calibrated static rule on ``towers`` towers of the prediction population (their own streams)."""
     xs, ys = [], []
     for i in range(towers):

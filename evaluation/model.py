@@ -75,6 +75,7 @@ class EvalConfig:
     # beside the model's predictions: the Bayes limit, the static rule on the model's own belief and the
     # calibrated static rule (evaluation/bayes.py)
     predict_baselines: bool = True
+    calibration_towers: int = 100  # the calibrated static rule is fitted on this many other towers
     # Mismatch between the model and the world (all off by default: the model knows everything but the noise)
     model_sensor_scale: float = 1.0  # the model is told sensor sigma x this (0.5, 2: mis-specified noise)
     perception_bias_m: float = 0.0  # block k of a tower is observed this much x k further along +x (a shear)
@@ -84,7 +85,7 @@ class EvalConfig:
     # prior_towers observed towers of the population, noise.TowerPrior.learn) and its physical uncertainty
     # (the stability request's "physical": mass_rel_sigma, friction_rel_sigma, com_sigma_m, ...)
     model_prior: str = "flat"
-    prior_towers: int = 200
+    prior_towers: int = 100
     model_physical: tuple[tuple[str, float], ...] = ()
     ensemble: tuple[str, ...] = ()  # predictions on each of these backends on the same samples (an ensemble)
 
@@ -103,8 +104,8 @@ class EvalConfig:
         lo, hi = self.blocks
         if not (1 <= lo <= hi):
             raise ValueError(f"blocks must be K..M with 1 <= K <= M, got {lo}..{hi}")
-        if self.episodes < 1 or self.place < 1:
-            raise ValueError("episodes and place must be at least 1")
+        if self.episodes < 0 or self.place < 1 or (self.episodes == 0 and self.predict_towers == 0):
+            raise ValueError("place must be at least 1, episodes at least 1 (0 with predictions only)")
         if self.model_prior not in ("flat", "learned"):
             raise ValueError(f"model_prior must be flat or learned, got {self.model_prior!r}")
         if not (0 < self.model_sensor_scale <= 10):

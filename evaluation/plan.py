@@ -144,7 +144,8 @@ def run_predictions(cfg: EvalConfig, model: Model, world: World,
         options["tower_prior"] = learned_prior(cfg).to_dict()
     if cfg.model_physical:
         options["physical"] = dict(cfg.model_physical)
-    calibrated = bayes.calibrate_static_rule(cfg, cfg.sensor_sigma_m) if cfg.predict_baselines else None
+    calibrated = (bayes.calibrate_static_rule(cfg, cfg.sensor_sigma_m, cfg.calibration_towers)
+                  if cfg.predict_baselines else None)
     out = []
     for i in range(cfg.predict_towers):
         tower = draw_tower(cfg, PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)

@@ -283,15 +283,24 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
         if prediction_sweep:
             rows = sorted([{"sensor_sigma_m": cfg["sensor_sigma_m"], "metrics": pm}, *prediction_sweep],
                           key=lambda r: r["sensor_sigma_m"])
-            md += ["The same towers observed with other sensor noise (same model, same world):", "",
+            md += ["The same towers observed with other sensor noise (same model, same world); Bayes: the expected "
+                   "accuracy and Brier of the Bayes-optimal predictor under the generator's prior; gap closed: the share "
+                   "of the static rule's distance to the Bayes limit the model closes (accuracy / Brier):", "",
                    "| sensor sigma (mm) | model accuracy [95% CI] | model Brier | static rule accuracy [95% CI] | "
-                   "static rule Brier |", "|---|---|---|---|---|"]
+                   "static rule Brier | rule on the belief acc. / Brier | calibrated rule acc. / Brier | Bayes acc. / Brier "
+                   "| gap closed |", "|---|---|---|---|---|---|---|---|---|"]
             for r in rows:
                 m = r["metrics"]
+                extra = "| - | - | - | - |"
+                if "bayes" in m:
+                    extra = (f"| {m['static_belief']['accuracy']:.2f} / {m['static_belief']['brier']:.3f} | "
+                             f"{m['calibrated_rule']['accuracy']:.2f} / {m['calibrated_rule']['brier']:.3f} | "
+                             f"{m['bayes']['expected_accuracy']:.3f} / {m['bayes']['expected_brier']:.3f} | "
+                             f"{m['gap_closed']['accuracy']:.2f} / {m['gap_closed']['brier']:.2f} |")
                 md.append(f"| {r['sensor_sigma_m'] * 1000:g} | {m['accuracy']:.2f} [{m['accuracy_ci'][0]:.2f}, "
                           f"{m['accuracy_ci'][1]:.2f}] | {m['brier']:.3f} | {m['static_rule_accuracy']:.2f} "
                           f"[{m['static_rule_accuracy_ci'][0]:.2f}, {m['static_rule_accuracy_ci'][1]:.2f}] | "
-                          f"{m['static_rule_brier']:.3f} |")
+                          f"{m['static_rule_brier']:.3f} " + extra)
             md.append("")
     if results["skipped_episodes"]:
         md += [f"Skipped (the drawn initial tower fell in the world): {results['skipped_episodes']}", ""]

@@ -884,7 +884,8 @@ def _evaluation_mismatch(args: argparse.Namespace) -> dict[str, Any]:
                                                        ("com_sigma_m", args.model_com_sigma)) if value)
     return dict(model_sensor_scale=args.model_sensor_scale, perception_bias_m=args.perception_bias,
                 world_mass_error=args.world_mass_error, world_friction_error=args.world_friction_error,
-                model_prior=args.model_prior, prior_towers=args.prior_towers, model_physical=physical,
+                model_prior=args.model_prior, prior_towers=args.prior_towers, calibration_towers=args.prior_towers,
+                model_physical=physical,
                 ensemble=tuple(args.ensemble or ()), predict_baselines=args.predict_baselines)
 
 
@@ -901,7 +902,8 @@ def _add_evaluation_mismatch_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--model-prior", choices=("flat", "learned"), default="flat",
                    help="the model's prior over the true tower in predictions: flat, or learned from "
                         "--prior-towers observed towers of the population (default flat)")
-    g.add_argument("--prior-towers", type=int, default=200, metavar="N", help="towers the prior is learned from")
+    g.add_argument("--prior-towers", type=int, default=100, metavar="N",
+                   help="towers the prior is learned from, and the calibrated rule fitted on (default 100)")
     g.add_argument("--model-mass-sigma", type=float, default=0.0, metavar="S",
                    help="predictions: the model's log-normal mass uncertainty per block (default 0)")
     g.add_argument("--model-friction-sigma", type=float, default=0.0, metavar="S",

@@ -175,7 +175,7 @@ def test_com_margins_are_the_static_rule():
 
 def test_strategies_see_identical_episodes_and_the_world_backend_is_honoured(tmp_path):
     cfg = ev.EvalConfig(**SMALL, strategies=("centroid", "centre", "random"), model_backend="mujoco",
-                        world_backend="pybullet", predict_towers=3, predict_samples=20)
+                        world_backend="pybullet", predict_towers=3, predict_samples=20, predict_baselines=False)
     with create_backend("pybullet") as engine, EmbeddedFarm(workers=1, backend="mujoco") as farm, \
             Client(farm.endpoint) as client:
         world = ev.World(engine)
@@ -261,3 +261,66 @@ def test_the_world_hands_on_its_tower_through_observation_conditioning():
                          w * z2 + x * y2 - y * x2 + z * w2, w * w2 - x * x2 - y * y2 - z * z2]
     rested = ev.handed_on(tower.with_poses(noisy))
     np.testing.assert_allclose(rested.poses, tower.poses, atol=1e-9)  # flat, touching, x, y and yaw kept
+
+
+# --- the information limit and the static baselines (evaluation/bayes.py) -------------------------------
+
+
+def test_the_bayes_posterior_knows_what_the_generator_knows():
+    from stackcause.evaluation import bayes
+
+    cfg = ev.EvalConfig(**{**SMALL, "blocks": (3, 3), "offset_m": 0.01})
+    # Without noise the posterior is the observation's own verdict; a tower seen far inside its margin
+    # range stands, one seen past it falls.
+    for i in range(3):
+        tower = ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, i, cfg.predict_margin_m)
+        margin = equilibrium.static_margin(tower)
+        exact = bayes.bayes_probability(cfg, ev.observe(ev.EvalConfig(**{**SMALL, "blocks": (3, 3), "offset_m": 0.01,
+                                                                         "sensor_sigma_m": 1e-5}), tower, i, 0),
+                                        1e-5, i, samples=200)
+        if abs(margin) > 2e-4:
+            assert exact["p"] == (1.0 if margin > 0 else 0.0)
+    # The prior's density: zero outside the generator's margin range, and the same for a tower at any
+    # distance along one ray only through the margin's slope and r^-(D-1) (direction fixed).
+    tower = ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, 0, cfg.predict_margin_m)
+    xy = tower.poses[None, :, :2]
+    far = xy * 40  # offsets 40 times as large: past every margin in range
+    m = bayes.margins_of(tower, np.concatenate([xy, far]))
+    logp = bayes.log_prior(cfg, tower, np.concatenate([xy, far]), m)
+    assert np.isfinite(logp[0]) and logp[1] == -np.inf
+    # With 2 mm of noise the posterior is a probability, and reproducible.
+    seen = ev.observe(cfg, tower, 0, 0)
+    a, b = bayes.bayes_probability(cfg, seen, 0.002, 0, samples=500), bayes.bayes_probability(cfg, seen, 0.002, 0, samples=500)
+    assert a == b and 0.0 <= a["p"] <= 1.0 and a["ess"] > 10
+
+
+def test_the_calibrated_rule_is_a_logistic_fit_and_the_belief_rule_uses_the_query_samples():
+    from stackcause.evaluation import bayes
+
+    x = np.linspace(-0.01, 0.01, 200)
+    y = x > 0.001  # a threshold at 1 mm: the fit's P crosses 0.5 there
+    a, b = bayes.fit_logistic(x, y)
+    assert a > 0 and -b / a == pytest.approx(0.001, abs=2e-4)
+    cfg = ev.EvalConfig(**{**SMALL, "blocks": (2, 2), "offset_m": 0.01})
+    tower = ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, 1, (0.008, 0.008))  # 8 mm inside: the belief stands
+    assert bayes.static_belief_probability(tower, 0.001, 3, 50) == 1.0
+    leaning = ev.draw_tower(cfg, ev.PREDICT_TOWER_STREAM, 1, (-0.008, -0.008))
+    assert bayes.static_belief_probability(leaning, 0.001, 3, 50) == 0.0
+    rule = bayes.calibrate_static_rule(cfg, 0.002, towers=20)
+    assert rule.towers == 20 and rule.probability(0.01) > rule.probability(-0.01)
+
+
+def test_prediction_metrics_report_the_gap_closed_by_hand():
+    recs = [{"p_stable": p, "stood": s, "static_rule_stands": r, "rollouts": 10, "decision_s": 0.1,
+             "bayes_p": bp, "bayes_ess": 100.0, "static_belief_p": sb, "calibrated_rule_p": cr}
+            for p, s, r, bp, sb, cr in [(0.9, True, True, 0.9, 1.0, 0.8), (0.6, False, True, 0.3, 0.6, 0.7),
+                                        (0.2, False, False, 0.1, 0.0, 0.2), (0.4, True, False, 0.6, 0.4, 0.3)]]
+    m = ev.prediction_metrics(recs)
+    # rule accuracy 0.5, model 0.5; Bayes expected accuracy mean(0.9, 0.7, 0.9, 0.6) = 0.775
+    assert m["bayes"]["expected_accuracy"] == pytest.approx(0.775)
+    assert m["bayes"]["expected_brier"] == pytest.approx((0.09 + 0.21 + 0.09 + 0.24) / 4)
+    assert m["gap_closed"]["accuracy"] == pytest.approx(0.0)
+    rule_brier, model_brier = 0.5, (0.01 + 0.36 + 0.04 + 0.36) / 4
+    assert m["gap_closed"]["brier"] == pytest.approx((rule_brier - model_brier) / (rule_brier - 0.1575))
+    assert m["static_belief"]["accuracy"] == pytest.approx(0.5)
+    assert m["calibrated_rule"]["model_vs"]["only_model_right"] == 0
