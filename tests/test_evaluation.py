@@ -324,3 +324,28 @@ def test_prediction_metrics_report_the_gap_closed_by_hand():
     assert m["gap_closed"]["brier"] == pytest.approx((rule_brier - model_brier) / (rule_brier - 0.1575))
     assert m["static_belief"]["accuracy"] == pytest.approx(0.5)
     assert m["calibrated_rule"]["model_vs"]["only_model_right"] == 0
+
+
+def test_mismatch_conditions_change_the_world_or_the_observation_and_nothing_else():
+    cfg = ev.EvalConfig(**{**SMALL, "blocks": (3, 3)})
+    tower = ev.draw_episode(cfg, 0).initial
+    biased = ev.EvalConfig(**{**SMALL, "blocks": (3, 3)}, perception_bias_m=0.001)
+    a, b = ev.observe(cfg, tower, 0, 0), ev.observe(biased, tower, 0, 0)
+    np.testing.assert_allclose(b.poses[:, 0] - a.poses[:, 0], [0.0, 0.001, 0.002], atol=1e-12)  # a shear
+    np.testing.assert_array_equal(b.poses[:, 1], a.poses[:, 1])
+    assert ev.EvalConfig(**SMALL, model_sensor_scale=2.0).model_sensor_sigma_m == pytest.approx(2 * SMALL.get(
+        "sensor_sigma_m", 0.002))
+    with create_backend("mujoco") as engine:
+        plain = ev.World(engine)
+        off = ev.World.for_config(engine, ev.EvalConfig(**SMALL, world_mass_error=0.3, world_friction_error=0.3))
+        assert plain.parameters(tower.scene.bodies) is None
+        p = off.parameters(tower.scene.bodies)
+        ratio = p.mass_kg[0] / tower.masses
+        assert np.all((ratio >= 0.7) & (ratio <= 1.3)) and len(set(np.round(ratio, 9))) == 3
+        # fixed per block name: the same block is as heavy in the next tower (with a block added)
+        again = off.parameters(tower.with_block(ev.draw_episode(cfg, 0).blocks[0]).scene.bodies)
+        np.testing.assert_array_equal(again.mass_kg[0, :3], p.mass_kg[0])
+        fell, _, _ = off.run(tower, tower.poses)  # the world runs with them
+        assert off.rollouts == 1 and isinstance(fell, bool)
+    with pytest.raises(ValueError, match="ensemble"):
+        ev.EvalConfig(**SMALL, ensemble=("mujoco",))
