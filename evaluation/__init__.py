@@ -13,7 +13,8 @@ Everything is re-exported here, so ``from stackcause import evaluation as ev`` r
 """
 
 from .baselines import com_choice, com_margins, placed_at, random_choice, support_grid
-from .metrics import (accuracy, brier_score, calibration, comparisons, metrics, paired_comparison, prediction_metrics,
+from .metrics import (accuracy, brier_score, calibration, choice_difference, comparisons, metrics, paired_comparison,
+                      prediction_metrics,
                       sign_test_p)
 from .model import (ACTUATION_STREAM, BLOCKS_STREAM, CALIBRATION_BINS, FOOTPRINT_M, GRID_STRATEGIES,
                     PREDICT_QUERY_STREAM, PREDICT_SENSOR_STREAM, PREDICT_TOWER_STREAM, QUERY_STREAM, RANDOM_STREAM,

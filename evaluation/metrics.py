@@ -163,6 +163,30 @@ def paired_comparison(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) 
             "p_value": sign_test_p(wins, losses)}
 
 
+def choice_difference(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """How far two strategies' first placements of each episode lie apart (the same observation, the same
+    belief): if the threshold-centroid and argmax never choose differently, the threshold cannot matter.
+    Per episode the distance between the commanded (x, y) of step 0; the share of episodes over 1 and 5 mm;
+    and where they differ by over 1 mm, the first placement's outcome of each."""
+    first_b = {ep["episode"]: ep["steps"][0] for ep in b if ep["steps"]}
+    d, outcomes = [], {"only_first_stood": 0, "only_second_stood": 0, "both_stood": 0, "neither": 0}
+    for ep in a:
+        if not ep["steps"] or ep["episode"] not in first_b:
+            continue
+        sa, sb = ep["steps"][0], first_b[ep["episode"]]
+        dist = math.hypot(sa["commanded"]["x"] - sb["commanded"]["x"], sa["commanded"]["y"] - sb["commanded"]["y"])
+        d.append(dist)
+        if dist > 1e-3:
+            key = ("both_stood" if sa["stood"] and sb["stood"] else "only_first_stood" if sa["stood"]
+                   else "only_second_stood" if sb["stood"] else "neither")
+            outcomes[key] += 1
+    arr = np.array(d)
+    return {"episodes": len(d), "median_mm": float(np.median(arr) * 1000) if len(d) else float("nan"),
+            "max_mm": float(arr.max() * 1000) if len(d) else float("nan"),
+            "share_over_1mm": float(np.mean(arr > 1e-3)) if len(d) else float("nan"),
+            "share_over_5mm": float(np.mean(arr > 5e-3)) if len(d) else float("nan"), "where_over_1mm": outcomes}
+
+
 def comparisons(records: dict[str, Sequence[dict[str, Any]]], reference: str = "centroid") -> dict[str, Any]:
     """The reference strategy (the paper's threshold-centroid) paired against every other strategy."""
     if reference not in records:

@@ -34,7 +34,7 @@ from stackcause.tower import Block, Tower
 
 from . import bayes
 from .baselines import com_choice, random_choice
-from .metrics import comparisons, metrics, prediction_metrics
+from .metrics import choice_difference, comparisons, metrics, prediction_metrics
 from .model import (GRID_STRATEGIES, PREDICT_QUERY_STREAM, PREDICT_SENSOR_STREAM, PREDICT_TOWER_STREAM,
                     PRIOR_SENSOR_STREAM, PRIOR_TOWER_STREAM, EvalConfig,
                     Episode, World, _u, actuation_draw, draw_episode, draw_tower, executed_poses, handed_on, observe,
@@ -225,6 +225,8 @@ def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int
         "skipped_episodes": skipped,
         "metrics": {s: metrics(records[s]) for s in cfg.strategies},
         "comparisons": comparisons(records),
+        "centroid_vs_argmax": (choice_difference(records["centroid"], records["argmax"])
+                               if "centroid" in records and "argmax" in records else None),
         "records": records,
         "predictions": predictions,
         "prediction_metrics": prediction_metrics(predictions) if predictions else None,

@@ -270,6 +270,16 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
     ]
     if results.get("comparisons"):
         md += ["## Paired comparison (task success)", "", comparisons_table(results["comparisons"]), ""]
+    if results.get("centroid_vs_argmax"):
+        c = results["centroid_vs_argmax"]
+        w = c["where_over_1mm"]
+        md += ["## Does the threshold matter? (centroid against argmax)", "",
+               f"On the first placement of each of {c['episodes']} episodes (the same observation and belief for both) "
+               f"the threshold-centroid's and argmax's commanded positions lie a median {c['median_mm']:.1f} mm apart "
+               f"(at most {c['max_mm']:.1f} mm); {c['share_over_1mm']:.0%} of episodes over 1 mm, "
+               f"{c['share_over_5mm']:.0%} over 5 mm. Where they differ by over 1 mm: only the centroid's placement "
+               f"stood {w['only_first_stood']} times, only argmax's {w['only_second_stood']}, both {w['both_stood']}, "
+               f"neither {w['neither']}.", ""]
     if pm:
         md += ["## Stability prediction", "",
                f"{pm['towers']} towers of {cfg['blocks'][0]}..{cfg['blocks'][1]} blocks drawn like the episodes' but with "

@@ -349,3 +349,13 @@ def test_mismatch_conditions_change_the_world_or_the_observation_and_nothing_els
         assert off.rollouts == 1 and isinstance(fell, bool)
     with pytest.raises(ValueError, match="ensemble"):
         ev.EvalConfig(**SMALL, ensemble=("mujoco",))
+
+
+def test_the_centroid_and_argmax_choices_are_compared_on_the_same_first_step():
+    a = [{"episode": 0, "steps": [{"commanded": {"x": 0.0, "y": 0.0}, "stood": True}]},
+         {"episode": 1, "steps": [{"commanded": {"x": 0.01, "y": 0.0}, "stood": True}]}]
+    b = [{"episode": 0, "steps": [{"commanded": {"x": 0.0, "y": 0.0005}, "stood": True}]},
+         {"episode": 1, "steps": [{"commanded": {"x": 0.0, "y": 0.0}, "stood": False}]}]
+    c = ev.choice_difference(a, b)
+    assert c["episodes"] == 2 and c["max_mm"] == pytest.approx(10.0) and c["share_over_1mm"] == 0.5
+    assert c["where_over_1mm"]["only_first_stood"] == 1 and c["share_over_5mm"] == 0.5
