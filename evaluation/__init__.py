@@ -9,7 +9,10 @@ Not a coordinator role: a client of the stackcause API (the model, on a farm) pl
 - :mod:`.metrics`: accuracy, Brier, calibration, paired tests;
 - :mod:`.presentation`: text tables, report.md and its figures.
 
-Everything is re-exported here, so ``from stackcause import evaluation as ev`` reaches all of it.
+- :mod:`.bayes`: the information limit of the prediction protocol and the static-rule predictors.
+
+Everything is re-exported here, so ``from stackcause import evaluation as ev`` reaches all of it. The
+sequence task's evaluation (issue 19) lives with its query, ``stackcause.coordinator.sequence.evaluation``.
 """
 
 from .baselines import com_choice, com_margins, placed_at, random_choice, support_grid
