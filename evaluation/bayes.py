@@ -22,8 +22,8 @@ Approximations, stated: dm/dr by a finite difference; the margin of a state belo
 the linear program's margin that the generator's bisection used); the margin is taken as decreasing along
 each ray (the bisection's crossing is then the only one).
 
-**The static rule in place of the simulator.** The model's own belief (the flat prior: every block
-N(z, sigma^2), the same counter-based samples as the model's stability query of the same seed) judged by the
+**The static rule in place of the simulator.** The model's own belief (its prior over the tower, flat or
+learned, and the same counter-based samples as the model's stability query of the same seed) judged by the
 static rule instead of rollouts: P = share of samples whose static margin is positive.
 
 **The calibrated static rule.** P = sigmoid(a * observed margin + b), two parameters fitted by maximum
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from stackcause import equilibrium
-from stackcause.noise import SensorNoise, normals, sample_true_states
+from stackcause.noise import SensorNoise, TowerPrior, normals
 from stackcause.tower import Tower
 
 from .model import EvalConfig, draw_tower, observe
@@ -101,11 +101,12 @@ def bayes_probability(cfg: EvalConfig, observed: Tower, sigma_m: float, index: i
     return {"p": p, "ess": float(w.sum() ** 2 / np.sum(w ** 2))}
 
 
-def static_belief_probability(observed: Tower, sigma_m: float, seed: int, samples: int) -> float:
-    """The model's flat-prior belief judged by the static rule: the share of its samples (the stability
-    query's own, for the same seed) whose static margin is positive."""
+def static_belief_probability(observed: Tower, sigma_m: float, seed: int, samples: int,
+                              prior: TowerPrior | None = None) -> float:
+    """The model's belief (``prior``: its prior over the tower, flat by default) judged by the static rule:
+    the share of its samples (the stability query's own, for the same seed) whose static margin is positive."""
     idx = np.arange(samples)
-    poses = sample_true_states(observed.poses, observed.sizes, SensorNoise.isotropic(sigma_m), seed, idx)
+    poses = (prior or TowerPrior()).sample(observed.poses, observed.sizes, SensorNoise.isotropic(sigma_m), seed, idx)
     m = equilibrium.tree_margins_batch(observed.sizes, observed.masses, poses)
     return float(np.mean(m.tree & (np.nan_to_num(m.margin_m, nan=-1.0) > 0)))
 

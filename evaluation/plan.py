@@ -140,8 +140,9 @@ def run_predictions(cfg: EvalConfig, model: Model, world: World,
         return []
     sigma = cfg.model_sensor_sigma_m
     options: dict[str, Any] = {}
-    if cfg.model_prior == "learned":
-        options["tower_prior"] = learned_prior(cfg).to_dict()
+    prior = learned_prior(cfg) if cfg.model_prior == "learned" else TowerPrior()
+    if not prior.is_flat:
+        options["tower_prior"] = prior.to_dict()
     if cfg.model_physical:
         options["physical"] = dict(cfg.model_physical)
     calibrated = (bayes.calibrate_static_rule(cfg, cfg.sensor_sigma_m, cfg.calibration_towers)
@@ -182,7 +183,7 @@ def run_predictions(cfg: EvalConfig, model: Model, world: World,
         if cfg.predict_baselines:
             b = bayes.bayes_probability(cfg, observed, cfg.sensor_sigma_m, i)
             rec["bayes_p"], rec["bayes_ess"] = b["p"], b["ess"]
-            rec["static_belief_p"] = bayes.static_belief_probability(observed, sigma, seed, cfg.predict_samples)
+            rec["static_belief_p"] = bayes.static_belief_probability(observed, sigma, seed, cfg.predict_samples, prior)
             rec["calibrated_rule_p"] = calibrated.probability(observed_margin)  # type: ignore[union-attr]
         out.append(rec)
         if log and (i + 1) % 10 == 0:
