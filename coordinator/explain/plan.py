@@ -1,0 +1,479 @@
+"""Post-hoc counterfactual explanations: why did the tower fall (or stand)?
+
+:class:`ExplainPlan` answers ``stackcause/api/v1/explain`` with twin worlds that
+share their exogenous draws (design.md section 1):
+
+1. **Abduction** by rejection sampling. Sample k draws the hidden true tower
+   ``S0 = z0 + Ws`` (sensor stream, index k) and the actuation noise ``Wa``
+   (actuation stream, index k; pinned to, or drawn from its posterior given, a
+   logged release pose). The *factual world* (the episode's command executed
+   from that true state) is simulated; a sample is accepted when it reproduces
+   the observed outcome (and, if given, the observed final poses within their
+   tolerance). The accepted samples are the posterior; with rejection their
+   weights are equal, so the effective sample size is their count.
+2. **Necessity**: for each explanation variable X, the accepted samples are
+   simulated again with X at its contrast value x' and every other exogenous
+   draw unchanged. ``PN = P(Y_x' = y' | X = x, Y = y)``.
+3. **Sufficiency** needs an explicit contrast, because conditioning on the
+   whole episode collapses PNS to PN. The contrast used here: *prior worlds*
+   (fresh draws j from p(S0 | z0) and p(Wa), index range starting at
+   :data:`PRIOR_BASE`) with X at its contrast value; among those with the
+   opposite outcome y', X is set to the value abducted from the episode
+   (accepted sample ``acc[j mod n_acc]``, every other draw from world j).
+   ``PS = P(Y_x = y | X = x', Y = y')`` over those worlds and
+   ``PNS = P(Y_x = y, Y_x' = y')`` over all the prior worlds.
+4. **Flips**: for the top causes, per accepted sample that flipped, bisection
+   over a scale s of the abducted deviation (``x' + s (x - x')``) for the
+   largest deviation that still flips the outcome; run as further jobs.
+5. **Contrastive search**: P(stands | z0, do(A = a)) over a small grid of
+   commands around the episode's command (common random numbers over prior
+   worlds), and the nearest command that would have stood with high
+   probability: what a search over actions would blame.
+
+Explanation variables and their contrast values (x'):
+
+- ``actuation``: Wa = 0 (the block released exactly at the command).
+- ``sensor``: belief equals truth. Sensor noise acts only through the action,
+  so the action is *re-planned*: the command is kept relative to the perceived
+  supporting block and moved with it onto the true block. The answer is the
+  **total effect** (with the action held fixed the world would be unchanged:
+  the direct effect is zero by construction).
+- ``action``: the commanded x, y moved to the centre of the perceived top face
+  of the supporting block (yaw kept). The placement planner's own choice is
+  not used (the placement query is built separately); the centred placement is
+  the nominal contrast.
+- ``block:<name>`` for each block resting on other blocks: x, y centred over
+  its supports (orientation kept; every other block stays where it is).
+
+Every world is an ordinary rollout job tagged with its world and variable. The
+answer depends only on the outcomes by sample index: phases start when every
+job of the previous phase is in, and the next jobs are built from index-ordered
+data, so arrival order and worker count never change it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from stackcause import stats
+from stackcause.errors import ContradictoryEvidence
+from stackcause.physics import RolloutOutcomes, Scene, SimSettings
+
+from ..plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step, sample_chunks
+from .model import Model, variable_names
+from .request import PRIOR_BASE, ROUND_MARGIN, ExplainRequest
+from .text import deviation_summary, estimate, label, nominal, quantiles, sentence
+
+FINAL_POSE_GRACE_S = 1.0
+"""With final-pose evidence, factual rollouts run this long after a fall so the blocks come to rest."""
+
+
+
+
+@dataclass(frozen=True)
+class WorldTag:
+    """What a job simulates: which world, for which variable, for which samples."""
+
+    world: str  # factual | necessity | contrast | sufficiency | grid | flip | picture
+    variable: str | None
+    samples: tuple[int, ...]  # positions within the world's sample list
+    candidate: int | None = None
+
+
+class ExplainPlan:
+    """Twin-world explanation of one episode as a QueryPlan (see the module docstring)."""
+
+    kind = "explain"
+
+    def __init__(self, request: ExplainRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS):
+        self.request = request
+        self.backend = request.backend
+        self.job_rollouts = job_rollouts
+        ep = request.episode
+        self.model = Model(ep, request.seed)
+        self.y = ep.fell
+        self.variables = list(request.variables or variable_names(ep))
+        self.active = [v for v in self.variables if not self.model.trivial(v)]
+        self._keys = 0
+        self._pending: set[int] = set()
+        self._planned = 0
+        self._done = 0
+        self.phase = ""
+        # world -> variable -> arrays by position in that world's sample list
+        self.fell: dict[tuple[str, Any], np.ndarray] = {}
+        self.final: dict[tuple[str, Any], np.ndarray] = {}
+        self.g: dict[tuple[str, Any], np.ndarray] = {}  # stream indices of each world's samples
+        self.values: dict[tuple[str, Any], np.ndarray] = {}
+        self.extra_settings = request.settings
+        if ep.final_poses is not None:
+            self.factual_settings = SimSettings(**{**request.settings.to_dict(), "record_final_poses": True,
+                                                   "fall_grace_s": max(request.settings.fall_grace_s, FINAL_POSE_GRACE_S)})
+        else:
+            self.factual_settings = request.settings
+        self.grid_commands = self.model.grid(request.grid)
+        self.flip: dict[str, dict[str, np.ndarray]] = {}
+        self.flip_round = 0
+        self.drawn = 0  # abduction samples drawn so far (indices 0 .. drawn - 1)
+        self.rounds = 0  # further abduction rounds drawn (min_accepted)
+
+    # -- job bookkeeping ----------------------------------------------------------
+
+    def _world(self, name: str, var: Any, g: np.ndarray, poses: np.ndarray, settings: SimSettings,
+               values: np.ndarray | None = None, scene: Scene | None = None) -> list[RolloutJob]:
+        key = (name, var)
+        self.g[key] = np.asarray(g)
+        self.fell[key] = np.zeros(len(g), dtype=bool)
+        if values is not None:
+            self.values[key] = values
+        if settings.record_final_poses:
+            self.final[key] = np.zeros((len(g), self.model.n + 1, 7))
+        jobs = []
+        for chunk in sample_chunks(len(g), self.job_rollouts):
+            jobs.append(RolloutJob(self._keys, scene or self.model.scene, poses[chunk], settings,
+                                   tag=WorldTag(name, None if isinstance(var, tuple) else var,
+                                                tuple(int(c) for c in chunk), var[1] if isinstance(var, tuple) else None)))
+            self._pending.add(self._keys)
+            self._keys += 1
+            self._planned += len(chunk)
+        return jobs
+
+    def start(self) -> Step:
+        req, m = self.request, self.model
+        self.phase = "abduction"
+        jobs = self._abduction_round(0, req.samples)
+        prior = PRIOR_BASE + np.arange(req.contrast_samples)
+        for var in self.active:
+            zero = np.zeros((len(prior), 3))
+            jobs += self._world("contrast", var, prior, m.poses(prior, posterior=False, var=var, value=zero), req.settings)
+        grid_g = PRIOR_BASE + np.arange(req.grid_samples)
+        for c, cmd in enumerate(self.grid_commands):
+            jobs += self._world("grid", ("grid", c), grid_g, m.poses(grid_g, posterior=False, action=cmd), req.settings)
+        if req.given_standing:
+            # The tower alone under do(A = NULL), for the episode's samples and the prior worlds: a world
+            # counts only if its tower stood before the placement, as the robot saw it.
+            before = SimSettings(**{**req.settings.to_dict(), "record_final_poses": False})
+            tower_scene = req.episode.tower.scene
+            prior_all = PRIOR_BASE + np.arange(max(req.contrast_samples, req.grid_samples))
+            jobs += self._world("before", "prior", prior_all, m.tower_poses(prior_all), before, scene=tower_scene)
+        return Step(jobs=jobs)
+
+    def _abduction_round(self, lo: int, hi: int) -> list[RolloutJob]:
+        """Factual worlds (and, with given_standing, the tower alone) of abduction samples [lo, hi)."""
+        req, m = self.request, self.model
+        g = np.arange(lo, hi)
+        first = lo == 0
+        var_f = None if first else ("factual", self.rounds)
+        jobs = self._world("factual", var_f, g, m.poses(g, posterior=True), self.factual_settings)
+        if req.given_standing:
+            before = SimSettings(**{**req.settings.to_dict(), "record_final_poses": False})
+            var_b = "samples" if first else ("before", self.rounds)
+            jobs += self._world("before", var_b, g, m.tower_poses(g), before, scene=req.episode.tower.scene)
+        self.drawn = hi
+        return jobs
+
+    def _merge_round(self) -> None:
+        """Append the last abduction round's worlds to the episode's sample lists (index order kept)."""
+        for base, extra in ((("factual", None), ("factual", ("factual", self.rounds))),
+                            (("before", "samples"), ("before", ("before", self.rounds)))):
+            if extra not in self.fell:
+                continue
+            self.fell[base] = np.concatenate([self.fell[base], self.fell.pop(extra)])
+            self.g[base] = np.concatenate([self.g[base], self.g.pop(extra)])
+            if extra in self.final:
+                self.final[base] = np.concatenate([self.final[base], self.final.pop(extra)])
+
+    def _more_samples(self) -> Step | None:
+        """Another abduction round while fewer than ``min_accepted`` are consistent and draws remain."""
+        req = self.request
+        if req.min_accepted is None:
+            return None
+        n_acc = len(self.accepted())
+        if n_acc >= req.min_accepted or self.drawn >= req.max_samples:
+            return None
+        rate = max(n_acc, 1) / self.drawn
+        size = max(math.ceil(req.samples / 4), math.ceil((req.min_accepted - n_acc) / rate * ROUND_MARGIN))
+        self.rounds += 1
+        return Step(jobs=self._abduction_round(self.drawn, min(req.max_samples, self.drawn + size)))
+
+    def _stood_before(self, which: str, n: int) -> np.ndarray:
+        """Whether the first n worlds of ``which`` (samples | prior) had a tower standing before the placement."""
+        if not self.request.given_standing:
+            return np.ones(n, dtype=bool)
+        return ~self.fell[("before", which)][:n]
+
+    def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
+        if job.key not in self._pending:
+            return Step()
+        self._pending.discard(job.key)
+        self._done += job.rollouts
+        tag: WorldTag = job.tag
+        key = (tag.world, (tag.world, tag.candidate) if tag.candidate is not None else tag.variable)
+        pos = np.array(tag.samples)
+        self.fell[key][pos] = outcomes.fell
+        if key in self.final and outcomes.final_poses is not None:
+            self.final[key][pos] = outcomes.final_poses
+        if self._pending:
+            return Step()
+        return self._next_phase()
+
+    def progress(self) -> tuple[int, int]:
+        return self._done, self._planned
+
+    # -- phases ---------------------------------------------------------------------
+
+    def _next_phase(self) -> Step:
+        if self.phase == "abduction":
+            self._merge_round()
+            more = self._more_samples()
+            return more if more is not None else self._start_twins()
+        if self.phase == "twins":
+            return self._start_flips()
+        if self.phase == "flips":
+            step = self._flip_round_done()
+            if step is not None:
+                return step
+        return Step(answer=self.answer())
+
+    def accepted(self) -> np.ndarray:
+        fell = self.fell[("factual", None)]
+        ok = (fell == self.y) & self._stood_before("samples", len(fell))
+        ev = self.request.episode.final_poses
+        if ev is not None:
+            final = self.final[("factual", None)]
+            for i, xyz in ev.positions:
+                ok &= np.linalg.norm(final[:, i, :3] - np.array(xyz)[None], axis=1) <= ev.tolerance_m
+        return np.flatnonzero(ok)
+
+    def _start_twins(self) -> Step:
+        req, m = self.request, self.model
+        acc = self.accepted()
+        if len(acc) == 0:
+            evidence = "outcome" + (" and evidence" if req.episode.release or req.episode.final_poses else "")
+            if req.given_standing:
+                evidence += " with the tower standing before the placement"
+            raise ContradictoryEvidence(
+                f"none of {self.drawn} samples of the model reproduces the observed {evidence} "
+                f"(the tower {req.episode.outcome}): its probability is below "
+                f"{stats.wilson_interval(0, self.drawn)[1]:.2g} at 95%, and likely zero. Check the episode "
+                "(noise models, command, outcome) or ask for more samples",
+                field="episode", samples=self.drawn)
+        self.acc = acc
+        self.phase = "twins"
+        jobs: list[RolloutJob] = []
+        for var in self.active:
+            zero = np.zeros((len(acc), 3))
+            jobs += self._world("necessity", var, acc, m.poses(acc, posterior=True, var=var, value=zero), req.settings)
+            contrast_fell = self.fell[("contrast", var)]
+            # prior worlds (whose tower stood before the placement) with the opposite outcome at x'
+            flipped = np.flatnonzero((contrast_fell != self.y) & self._stood_before("prior", len(contrast_fell)))
+            if len(flipped):
+                g = self.g[("contrast", var)][flipped]
+                partner = acc[flipped % len(acc)]
+                values = m.deviations(var, partner, posterior=True)
+                jobs += self._world("sufficiency", var, g, m.poses(g, posterior=False, var=var, value=values),
+                                    req.settings, values=values)
+                self.values[("sufficiency_pos", var)] = flipped
+        return Step(jobs=jobs) if jobs else self._next_phase()
+
+    def _start_flips(self) -> Step:
+        req, m = self.request, self.model
+        self.phase = "flips"
+        ranked = self._ranked()
+        self.flip_vars = [c["variable"] for c in ranked[: req.flip_top] if c["pn"]["value"] and c["pn"]["value"] > 0
+                          and c["variable"] in self.active]
+        for var in self.flip_vars:
+            nec = self.fell[("necessity", var)]
+            flipped = self.acc[np.flatnonzero(nec != self.y)][: req.flip_samples]
+            if len(flipped) == 0:
+                continue
+            self.flip[var] = {"g": flipped, "dev": m.deviations(var, flipped, posterior=True),
+                              "lo": np.zeros(len(flipped)), "hi": np.ones(len(flipped))}
+        jobs = self._flip_jobs() + self._picture_jobs(ranked)
+        return Step(jobs=jobs) if jobs else self._next_phase()
+
+    def _flip_jobs(self) -> list[RolloutJob]:
+        jobs: list[RolloutJob] = []
+        if self.flip_round >= self.request.flip_rounds:
+            return jobs
+        for var, f in self.flip.items():
+            mid = 0.5 * (f["lo"] + f["hi"])
+            f["mid"] = mid
+            poses = self.model.poses(f["g"], posterior=True, var=var, value=f["dev"] * mid[:, None])
+            jobs += self._world("flip", var, f["g"], poses, self.request.settings)
+        return jobs
+
+    def _flip_round_done(self) -> Step | None:
+        if not self.flip or self.flip_round >= self.request.flip_rounds:
+            return None
+        for var, f in self.flip.items():
+            flipped = self.fell[("flip", var)] != self.y
+            f["lo"] = np.where(flipped, f["mid"], f["lo"])
+            f["hi"] = np.where(flipped, f["hi"], f["mid"])
+        self.flip_round += 1
+        jobs = self._flip_jobs()
+        return Step(jobs=jobs) if jobs else None
+
+    def _picture_jobs(self, ranked: list[dict[str, Any]]) -> list[RolloutJob]:
+        """Factual and counterfactual worlds of one sample for the top cause, with final poses."""
+        top = ranked[0]["variable"] if ranked else None
+        self.picture_var = None
+        if top is None or top not in self.active:
+            return []
+        nec = self.fell[("necessity", top)]
+        idx = np.flatnonzero(nec != self.y)
+        k = self.acc[idx[0]] if len(idx) else self.acc[0]
+        self.picture_var, self.picture_sample = top, int(k)
+        settings = SimSettings(**{**self.request.settings.to_dict(), "record_final_poses": True,
+                                  "fall_grace_s": max(self.request.settings.fall_grace_s, FINAL_POSE_GRACE_S)})
+        g = np.array([k])
+        m = self.model
+        self.picture_initial = {"factual": m.poses(g, posterior=True)[0],
+                                "counterfactual": m.poses(g, posterior=True, var=top, value=np.zeros((1, 3)))[0]}
+        jobs = self._world("picture", ("picture", 0), g, self.picture_initial["factual"][None], settings)
+        jobs += self._world("picture", ("picture", 1), g, self.picture_initial["counterfactual"][None], settings)
+        return jobs
+
+    # -- the answer -----------------------------------------------------------------
+
+    def _estimates(self, var: str) -> dict[str, Any]:
+        acc = self.acc
+        M = int(self._stood_before("prior", self.request.contrast_samples).sum())
+        if var not in self.active:
+            # X is at its contrast value in every sample: the counterfactual world is the factual one.
+            return {"pn": estimate(0, len(acc)), "ps": estimate(None, 0), "pns": estimate(0, M), "trivial": True}
+        nec = self.fell[("necessity", var)]
+        pn_count = int(np.sum(nec != self.y))
+        contrast = self.fell[("contrast", var)]
+        flipped = np.flatnonzero((contrast != self.y) & self._stood_before("prior", len(contrast)))
+        suff = self.fell.get(("sufficiency", var))
+        ps_count = int(np.sum(suff == self.y)) if suff is not None else 0
+        return {"pn": estimate(pn_count, len(acc)), "ps": estimate(ps_count, len(flipped)), "pns": estimate(ps_count, M),
+                "trivial": False}
+
+    def _ranked(self) -> list[dict[str, Any]]:
+        causes = []
+        m = self.model
+        for var in self.variables:
+            est = self._estimates(var)
+            dev = m.deviations(var, self.acc, posterior=True)
+            causes.append({"variable": var, "label": label(var), **est, "value": deviation_summary(dev),
+                           "nominal": nominal(var)})
+        causes.sort(key=lambda c: (-(c["pns"]["value"] or 0.0), -(c["pn"]["value"] or 0.0), c["variable"]))
+        return causes
+
+    def answer(self) -> dict[str, Any]:
+        req, ep = self.request, self.request.episode
+        causes = self._ranked()
+        for c in causes:
+            c["flip"] = self._flip_summary(c["variable"])
+        separated = None
+        if len(causes) >= 2:
+            separated = bool(causes[0]["pns"]["ci"][0] > causes[1]["pns"]["ci"][1])
+        contrastive = self._contrastive()
+        rollouts = self._done
+        return {
+            "query": "explain",
+            "episode": ep.name,
+            "outcome": ep.outcome,
+            "seed": req.seed,
+            "samples": self.drawn,
+            "abduction_rounds": self.rounds + 1,
+            "contrast_samples": req.contrast_samples,
+            "given_standing": self._given_standing_summary(),
+            "accepted": int(len(self.acc)),
+            "effective_sample_size": float(len(self.acc)),
+            "acceptance_rate": len(self.acc) / self.drawn,
+            "evidence": [e for e, on in (("outcome", True), ("release_pose", ep.release is not None),
+                                         ("final_poses", ep.final_poses is not None)) if on],
+            "method": {
+                "abduction": "rejection sampling: equal weights, effective sample size = accepted samples"
+                + ("; actuation noise drawn from its posterior given the logged release" if ep.release else ""),
+                "sufficiency_contrast": "prior worlds (fresh draws from p(S0 | z0), p(Wa)) with X at its contrast "
+                "value and the opposite outcome, then X set to a value abducted from the episode",
+                "sensor_effect": "total effect: the action is re-planned on the true tower (kept relative to the "
+                "perceived supporting block); with the action held fixed the effect would be zero",
+                "action_contrast": "centred on the perceived top face of the supporting block (yaw kept); the "
+                "placement planner's choice is not used",
+                "block_contrast": "centred in x, y over its supports, orientation kept, other blocks unmoved",
+            },
+            "causes": causes,
+            "top_cause": causes[0]["variable"] if causes else None,
+            "top_separated": separated,
+            "contrastive": contrastive,
+            "summary": sentence(causes, contrastive, self.model),
+            "picture": self._picture(),
+            "rollouts": rollouts,
+            "worlds": self._world_counts(),
+            "support_block": ep.tower.blocks[self.model.support].name,
+        }
+
+    def _given_standing_summary(self) -> dict[str, Any] | None:
+        """How many of the episode's samples and of the prior worlds had a tower standing before the placement."""
+        if not self.request.given_standing:
+            return None
+        samples, prior = self.fell[("before", "samples")], self.fell[("before", "prior")]
+        return {"samples": int(len(samples)), "samples_stood": int((~samples).sum()),
+                "prior_worlds": int(len(prior)), "prior_stood": int((~prior).sum()),
+                "p_tower_stands": float((~prior).mean())}
+
+    def _flip_summary(self, var: str) -> dict[str, Any] | None:
+        f = self.flip.get(var)
+        if f is None:
+            return None
+        mag = np.linalg.norm(f["dev"][:, :2], axis=1)
+        threshold = 0.5 * (f["lo"] + f["hi"])
+        at = threshold * mag  # the largest deviation that still flips the outcome
+        change = (1 - threshold) * mag
+        return {
+            "samples": int(len(mag)),
+            "rounds": self.flip_round,
+            "scale": quantiles(threshold),
+            "flips_below_m": quantiles(at),
+            "change_m": quantiles(change),
+            "meaning": "scale the abducted deviation towards the contrast value: the outcome flips once the "
+            "deviation is below flips_below_m, a change of change_m (median and 10-90% over samples)",
+        }
+
+    def _contrastive(self) -> dict[str, Any] | None:
+        if not self.grid_commands:
+            return None
+        cands = []
+        standing = self._stood_before("prior", self.request.grid_samples)
+        n = int(standing.sum())
+        if n == 0:
+            return None
+        for c, cmd in enumerate(self.grid_commands):
+            stood = int(np.sum(~self.fell[("grid", ("grid", c))] & standing))
+            lo, hi = stats.wilson_interval(stood, n)
+            cands.append({"x": float(cmd[0]), "y": float(cmd[1]), "yaw": float(cmd[2]),
+                          "distance_m": float(np.hypot(*(cmd[:2] - self.model.command[:2]))),
+                          "p_stands": stood / n, "ci": [lo, hi]})
+        command = cands[0]
+        thr = self.request.success_threshold
+        better = [c for c in cands[1:] if c["p_stands"] >= thr and c["p_stands"] > command["p_stands"]]
+        nearest = min(better, key=lambda c: (c["distance_m"], -c["p_stands"], c["x"], c["y"])) if better else None
+        best = max(cands, key=lambda c: (c["p_stands"], -c["distance_m"]))
+        return {"command": command, "nearest_success": nearest, "best": best, "threshold": thr,
+                "samples": n, "candidates": cands,
+                "meaning": "P(stands | z0, do(A = a)) over a grid around the command (prior worlds, common random numbers)"}
+
+    def _picture(self) -> dict[str, Any] | None:
+        if getattr(self, "picture_var", None) is None:
+            return None
+        out: dict[str, Any] = {"variable": self.picture_var, "sample": self.picture_sample}
+        for c, world in enumerate(("factual", "counterfactual")):
+            key = ("picture", ("picture", c))
+            out[world] = {"initial": self.picture_initial[world].tolist(), "final": self.final[key][0].tolist(),
+                          "fell": bool(self.fell[key][0])}
+        return out
+
+    def _world_counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for (world, _), fell in self.fell.items():
+            counts[world] = counts.get(world, 0) + int(len(fell))
+        return dict(sorted(counts.items()))
+
