@@ -1,26 +1,37 @@
 """The structural causal model of one episode: exogenous draws -> world poses under interventions.
 
 Pure functions over arrays: no jobs, no outcomes. :class:`Model` turns sample
-indices into the initial poses of a world (factual, or with one explanation
-variable at a given deviation from its contrast value).
+indices into the initial poses of a world: the factual one, or one with a single
+explanation variable at a given deviation from its contrast value. The contrast
+worlds, exactly (docs/explain.md has the same table):
+
+- ``actuation``: Wa = 0, the block released exactly at the command.
+- ``sensor`` (total effect of misperception): the belief equals the truth, so
+  the command, kept relative to the perceived supporting block, moves with that
+  block onto where it truly is; the tower is the true one.
+- ``perception:<k>`` (block k misperceived): block k where the robot saw it,
+  every other block where it truly was, the command unchanged (the belief is
+  unchanged; only the world differs in block k).
+- ``action``: the command moved to the centre of the perceived top face of the
+  supporting block (yaw kept); the tower is the true one.
+- ``block:<k>`` (structure) for a block resting on blocks: block k centred in x, y
+  over its true supports, orientation kept, and *its load comes along*: every
+  block it supports, directly or through others, moves by the same shift, and so
+  does the release when the placed block lands on one of them. No contrast world
+  takes a block out from under its load.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from stackcause import geometry
-from stackcause.errors import ContradictoryEvidence
-from stackcause.noise import ACTUATION_STREAM, SENSOR_STREAM, normals, perturb_poses
+from stackcause.noise import perturb_poses
 from stackcause.physics import BlockBody, Scene
 from stackcause.tower import Tower
 
 from ..episodes import Episode
-
-RELEASE_MAX_SD = 8.0
-"""A logged release further than this many standard deviations from the command is contradictory."""
+from .abduction import ExogenousDraws
 
 
 def supports_of(tower: Tower) -> list[list[int]]:
@@ -53,8 +64,21 @@ def support_block(tower: Tower, xy: tuple[float, float]) -> int:
     return best
 
 
+def loads_of(supports: list[list[int]]) -> list[list[int]]:
+    """For each block, every block it carries, directly or through others (its load), in index order."""
+    n = len(supports)
+    out: list[set[int]] = [set() for _ in range(n)]
+    for i in range(n - 1, -1, -1):  # supports have lower indices: a block's load is complete before its supports'
+        for j in supports[i]:
+            out[j] |= {i} | out[i]
+    return [sorted(s) for s in out]
+
+
 def variable_names(ep: Episode) -> list[str]:
+    """The explanation variables of an episode, in the order the answer lists them before ranking."""
     names = ["actuation", "sensor", "action"]
+    if not ep.sensor_noise.is_zero:
+        names += [f"perception:{b.name}" for b in ep.tower.blocks]
     for i, under in enumerate(supports_of(ep.tower)):
         if under:
             names.append(f"block:{ep.tower.blocks[i].name}")
@@ -66,8 +90,9 @@ class Model:
 
     A variable's *deviation* is its value relative to its contrast value, an
     ``(N, 3)`` array of (dx, dy, dyaw): the actuation noise; the misperception
-    of the supporting block (truth minus belief); the command minus the centred
-    command; a block's offset from centred over its supports.
+    of the supporting block (``sensor``) or of block k (``perception:<k>``),
+    truth minus belief; the command minus the centred command; a block's offset
+    from centred over its supports.
     """
 
     def __init__(self, ep: Episode, seed: int):
@@ -76,54 +101,27 @@ class Model:
         tower = ep.tower
         self.n = tower.n_blocks
         self.z0 = tower.poses
+        self.names = [b.name for b in tower.blocks]
         self.sizes = np.vstack([tower.sizes, np.array(ep.block.size_m)[None]])
         self.scene = Scene(tower.scene.bodies + (BlockBody(ep.block.name, ep.block.size_m, ep.block.mass_kg, ep.block.friction),))
         self.command = np.array(ep.action, dtype=float)
         self.support = support_block(tower, ep.action[:2])
         self.centred = np.array([self.z0[self.support, 0], self.z0[self.support, 1], ep.action[2]])
         self.supports = supports_of(tower)
+        self.loads = loads_of(self.supports)
         self.block_vars = {f"block:{tower.blocks[i].name}": i for i, u in enumerate(self.supports) if u}
-        self._release = self._release_posterior()
+        self.perception_vars = {f"perception:{b.name}": i for i, b in enumerate(tower.blocks)}
+        self.draws = ExogenousDraws(ep, seed)
 
     # exogenous draws
 
     def sensor_offsets(self, g: np.ndarray) -> np.ndarray:
         """(N, n, 3): true state minus observation, S0 = z0 + Ws offsets."""
-        return self.ep.sensor_noise.draw(self.seed, SENSOR_STREAM, g, self.n)
+        return self.draws.sensor_offsets(g)
 
     def actuation(self, g: np.ndarray, posterior: bool) -> np.ndarray:
         """(N, 3) actuation noise; from its posterior given the logged release for the episode's samples."""
-        eps = normals(self.seed, ACTUATION_STREAM, g, 3)
-        if posterior and self._release is not None:
-            mean, sd = self._release
-            return mean[None] + eps * sd[None]
-        return eps * self.ep.actuation_noise.sigmas[None]
-
-    def _release_posterior(self) -> tuple[np.ndarray, np.ndarray] | None:
-        rel = self.ep.release
-        if rel is None:
-            return None
-        r = np.array([rel.x_m, rel.y_m, rel.yaw_rad]) - self.command
-        r[2] = (r[2] + math.pi) % (2 * math.pi) - math.pi
-        prior = self.ep.actuation_noise.sigmas
-        log = np.array([rel.sigma_m, rel.sigma_m, rel.sigma_yaw_rad])
-        total = np.sqrt(prior**2 + log**2)
-        for k, axis in enumerate(("x", "y", "yaw")):
-            if total[k] == 0:
-                if abs(r[k]) > 1e-9:
-                    raise ContradictoryEvidence(
-                        f"the logged release differs from the command by {r[k]:.4g} in {axis}, but the actuation "
-                        "noise and the log are both exact on that axis: zero probability",
-                        field="episode.evidence.release_pose")
-            elif abs(r[k]) > RELEASE_MAX_SD * total[k]:
-                raise ContradictoryEvidence(
-                    f"the logged release is {abs(r[k]) / total[k]:.1f} standard deviations from the command in {axis} "
-                    f"(more than {RELEASE_MAX_SD:g}): the evidence has (practically) zero probability under the model",
-                    field="episode.evidence.release_pose")
-        with np.errstate(invalid="ignore", divide="ignore"):
-            gain = np.where(total > 0, prior**2 / np.where(total > 0, total**2, 1.0), 0.0)
-            sd = np.where(total > 0, prior * log / np.where(total > 0, total, 1.0), 0.0)
-        return gain * r, sd
+        return self.draws.actuation(g, posterior)
 
     # deviations (abducted values relative to nominal)
 
@@ -135,6 +133,8 @@ class Model:
             return ws[:, self.support, :].copy()
         if var == "action":
             return np.broadcast_to(self.command - self.centred, (N, 3)).copy()
+        if var in self.perception_vars:
+            return ws[:, self.perception_vars[var], :].copy()
         i = self.block_vars[var]
         truth = self.z0[None, :, :2] + ws[..., :2]
         dev = np.zeros((N, 3))
@@ -143,11 +143,10 @@ class Model:
 
     def trivial(self, var: str) -> bool:
         """True when the variable sits at its contrast value in every sample: Y_x' = Y_x exactly."""
-        ep = self.ep
         if var == "actuation":
-            return ep.actuation_noise.is_zero and (self._release is None or not np.any(self._release[0]))
-        if var == "sensor":
-            return ep.sensor_noise.is_zero
+            return self.draws.actuation_pinned_at_zero
+        if var == "sensor" or var in self.perception_vars:
+            return self.ep.sensor_noise.is_zero
         if var == "action":
             return not np.any(self.command - self.centred)
         return False
@@ -155,35 +154,53 @@ class Model:
     # worlds
 
     def poses(self, g: np.ndarray, *, posterior: bool, var: str | None = None, value: np.ndarray | None = None,
-              action: np.ndarray | None = None) -> np.ndarray:
-        """Initial poses ``(N, n + 1, 7)`` of the worlds of samples ``g``, with ``var`` set to deviation ``value``."""
+              action: np.ndarray | None = None, commands: np.ndarray | None = None) -> np.ndarray:
+        """Initial poses ``(N, n + 1, 7)`` of the worlds of samples ``g``, with ``var`` set to deviation ``value``.
+
+        ``action`` replaces the command in every world; ``commands`` ``(N, 3)`` gives each world its own
+        command, executed as given on the true tower (the robot decided again: no re-planning)."""
         g = np.asarray(g)
         ws = self.sensor_offsets(g)
         wa = self.actuation(g, posterior)
         N = len(g)
-        truth = perturb_poses(np.broadcast_to(self.z0, (N,) + self.z0.shape), ws)
         command = np.broadcast_to(self.command if action is None else action, (N, 3)).copy()
-        misperception = ws[:, self.support, :]
+        misperception = ws[:, self.support, :].copy()  # of the support: what the command is kept relative to
+        shift = np.zeros((N, 2))  # a structural contrast's shift of the support's load (the release comes along)
         if var == "actuation":
             wa = value
         elif var == "action":
             command = self.centred[None] + value
         elif var == "sensor":
             misperception = value
-        elif var is not None:
+        elif var in self.perception_vars:
+            # Block k's truth is set; the belief (and so the command) is not.
+            k = self.perception_vars[var]
+            ws = ws.copy()
+            ws[:, k, :] = value
+            misperception = ws[:, self.support, :].copy()
+        truth = perturb_poses(np.broadcast_to(self.z0, (N,) + self.z0.shape), ws)
+        if var in self.block_vars:
             i = self.block_vars[var]
-            truth[:, i, :2] = truth[:, self.supports[i], :2].mean(axis=1) + value[:, :2]
-        # Re-plan: the command is kept relative to the perceived support; the belief
-        # of the support is truth minus misperception (= z0 in the factual world).
-        belief_shift = ws[:, self.support, :] - misperception
-        rel = command[:, :2] - self.z0[self.support, :2][None]
-        c, s = np.cos(belief_shift[:, 2]), np.sin(belief_shift[:, 2])
-        command[:, 0] = self.z0[self.support, 0] + belief_shift[:, 0] + c * rel[:, 0] - s * rel[:, 1]
-        command[:, 1] = self.z0[self.support, 1] + belief_shift[:, 1] + s * rel[:, 0] + c * rel[:, 1]
-        command[:, 2] += belief_shift[:, 2]
+            centred = truth[:, self.supports[i], :2].mean(axis=1) + value[:, :2]
+            delta = centred - truth[:, i, :2]
+            moved = [i] + self.loads[i]
+            truth[:, moved, :2] += delta[:, None, :]
+            if self.support in moved:
+                shift = delta
+        if commands is not None:
+            command = np.asarray(commands, dtype=float).copy()
+        else:
+            # Re-plan: the command is kept relative to the perceived support; the belief
+            # of the support is truth minus misperception (= z0 in the factual world).
+            belief_shift = ws[:, self.support, :] - misperception
+            rel = command[:, :2] - self.z0[self.support, :2][None]
+            c, s = np.cos(belief_shift[:, 2]), np.sin(belief_shift[:, 2])
+            command[:, 0] = self.z0[self.support, 0] + belief_shift[:, 0] + c * rel[:, 0] - s * rel[:, 1]
+            command[:, 1] = self.z0[self.support, 1] + belief_shift[:, 1] + s * rel[:, 0] + c * rel[:, 1]
+            command[:, 2] += belief_shift[:, 2]
         placed = np.zeros((N, 1, 7))
-        placed[:, 0, 0] = command[:, 0] + wa[:, 0]
-        placed[:, 0, 1] = command[:, 1] + wa[:, 1]
+        placed[:, 0, 0] = command[:, 0] + wa[:, 0] + shift[:, 0]
+        placed[:, 0, 1] = command[:, 1] + wa[:, 1] + shift[:, 1]
         placed[:, 0, 3:7] = geometry.yaw_quat(command[:, 2] + wa[:, 2])
         world = geometry.settle_heights(self.sizes, np.concatenate([truth, placed], axis=1))
         # A release that misses the tower drops from the height of its support's top, as it would.
@@ -192,33 +209,38 @@ class Model:
         world[:, -1, 2] = np.maximum(world[:, -1, 2], support_top + hz[:, -1])
         return world
 
+    def true_towers(self, g: np.ndarray) -> np.ndarray:
+        """``(N, n, 7)``: the true tower S0 of samples ``g`` (not settled)."""
+        g = np.asarray(g)
+        return perturb_poses(np.broadcast_to(self.z0, (len(g),) + self.z0.shape), self.sensor_offsets(g))
+
     def tower_poses(self, g: np.ndarray) -> np.ndarray:
         """``(N, n, 7)``: the true tower S0 of samples ``g`` alone, before the placement (settled)."""
-        g = np.asarray(g)
-        truth = perturb_poses(np.broadcast_to(self.z0, (len(g),) + self.z0.shape), self.sensor_offsets(g))
-        return geometry.settle_heights(self.sizes[: self.n], truth)
+        return geometry.settle_heights(self.sizes[: self.n], self.true_towers(g))
 
     def deviations(self, var: str, g: np.ndarray, posterior: bool) -> np.ndarray:
         g = np.asarray(g)
         return self.deviation(var, self.sensor_offsets(g), self.actuation(g, posterior))
 
-    def grid(self, points: int) -> list[np.ndarray]:
-        """Commands on a points x points grid around the command, on the perceived support's top face."""
-        if points <= 0:
-            return []
+    def support_face(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The perceived support's top face: centre (2,), unit axes (2, 2) and half-extents (2,)."""
         tower = self.ep.tower
         axes = geometry.footprint_axes(tower.sizes[self.support], tower.poses[self.support, 3:7])
-        corners = geometry.footprint_corners(tower.poses[self.support, :2], axes)
-        half = float(np.min(np.linalg.norm(axes, axis=-1)))
-        step = half / 5.0
-        offsets = (np.arange(points) - (points - 1) / 2) * step
-        out = [self.command.copy()]
-        for dy in offsets:
-            for dx in offsets:
-                if dx == 0 and dy == 0:
-                    continue
-                cand = self.command + np.array([dx, dy, 0.0])
-                if geometry.signed_distance_inside(cand[:2], corners) >= 0:
-                    out.append(cand)
-        return out
+        half = np.linalg.norm(axes, axis=-1)
+        return tower.poses[self.support, :2].copy(), axes / half[:, None], half
 
+    def grid(self, points: int) -> list[np.ndarray]:
+        """The command, then ``points`` x ``points`` commands over the whole perceived top face of the support
+        (cell centres in the support's frame, yaw kept), for the contrastive search over actions."""
+        if points <= 0:
+            return []
+        centre, unit, half = self.support_face()
+        steps = -1.0 + (2.0 * np.arange(points) + 1.0) / points
+        out = [self.command.copy()]
+        for b in steps:
+            for a in steps:
+                xy = centre + a * half[0] * unit[0] + b * half[1] * unit[1]
+                if np.hypot(*(xy - self.command[:2])) < 1e-9:
+                    continue
+                out.append(np.array([xy[0], xy[1], self.command[2]]))
+        return out

@@ -64,12 +64,15 @@ from stackcause.errors import ContradictoryEvidence
 from stackcause.physics import RolloutOutcomes, Scene, SimSettings
 
 from ..plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step, sample_chunks
+from .abduction import consistent
 from .model import Model, variable_names
 from .request import PRIOR_BASE, ROUND_MARGIN, ExplainRequest
-from .text import deviation_summary, estimate, label, nominal, quantiles, sentence
+from .text import deviation_summary, estimate, headline, label, nominal, quantiles, rank_key, sentence
 
 FINAL_POSE_GRACE_S = 1.0
 """With final-pose evidence, factual rollouts run this long after a fall so the blocks come to rest."""
+REFINE_FRACTIONS = (0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875)
+"""Points on the segment from the command to the grid's nearest success that are tried too (smallest change)."""
 
 
 
@@ -240,13 +243,8 @@ class ExplainPlan:
 
     def accepted(self) -> np.ndarray:
         fell = self.fell[("factual", None)]
-        ok = (fell == self.y) & self._stood_before("samples", len(fell))
-        ev = self.request.episode.final_poses
-        if ev is not None:
-            final = self.final[("factual", None)]
-            for i, xyz in ev.positions:
-                ok &= np.linalg.norm(final[:, i, :3] - np.array(xyz)[None], axis=1) <= ev.tolerance_m
-        return np.flatnonzero(ok)
+        return consistent(fell, self.y, self._stood_before("samples", len(fell)), self.final.get(("factual", None)),
+                          self.request.episode.final_poses)
 
     def _start_twins(self) -> Step:
         req, m = self.request, self.model
@@ -292,8 +290,25 @@ class ExplainPlan:
                 continue
             self.flip[var] = {"g": flipped, "dev": m.deviations(var, flipped, posterior=True),
                               "lo": np.zeros(len(flipped)), "hi": np.ones(len(flipped))}
-        jobs = self._flip_jobs() + self._picture_jobs(ranked)
+        jobs = self._flip_jobs() + self._picture_jobs(ranked) + self._refine_jobs()
         return Step(jobs=jobs) if jobs else self._next_phase()
+
+    def _refine_jobs(self) -> list[RolloutJob]:
+        """Commands on the segment from the command to the grid's nearest success: a smaller change may do."""
+        self.refine_commands: list[np.ndarray] = []
+        found = self._contrastive(refined=False)
+        if found is None or found["nearest_success"] is None:
+            return []
+        near = found["nearest_success"]
+        target = np.array([near["x"], near["y"], near["yaw"]])
+        g = PRIOR_BASE + np.arange(self.request.grid_samples)
+        jobs: list[RolloutJob] = []
+        for c, f in enumerate(REFINE_FRACTIONS):
+            cmd = self.model.command + f * (target - self.model.command)
+            self.refine_commands.append(cmd)
+            jobs += self._world("refine", ("refine", c), g, self.model.poses(g, posterior=False, action=cmd),
+                                self.request.settings)
+        return jobs
 
     def _flip_jobs(self) -> list[RolloutJob]:
         jobs: list[RolloutJob] = []
@@ -362,7 +377,7 @@ class ExplainPlan:
             dev = m.deviations(var, self.acc, posterior=True)
             causes.append({"variable": var, "label": label(var), **est, "value": deviation_summary(dev),
                            "nominal": nominal(var)})
-        causes.sort(key=lambda c: (-(c["pns"]["value"] or 0.0), -(c["pn"]["value"] or 0.0), c["variable"]))
+        causes.sort(key=rank_key)
         return causes
 
     def answer(self) -> dict[str, Any]:
@@ -374,6 +389,7 @@ class ExplainPlan:
         if len(causes) >= 2:
             separated = bool(causes[0]["pns"]["ci"][0] > causes[1]["pns"]["ci"][1])
         contrastive = self._contrastive()
+        top = headline(causes)
         rollouts = self._done
         return {
             "query": "explain",
@@ -398,10 +414,17 @@ class ExplainPlan:
                 "perceived supporting block); with the action held fixed the effect would be zero",
                 "action_contrast": "centred on the perceived top face of the supporting block (yaw kept); the "
                 "placement planner's choice is not used",
-                "block_contrast": "centred in x, y over its supports, orientation kept, other blocks unmoved",
+                "block_contrast": "centred in x, y over its true supports, orientation kept; every block it carries "
+                "(and the release, if it lands on one of them) moves with it",
+                "perception_contrast": "block k where it was seen, every other block where it truly was, the command "
+                "unchanged",
+                "headline": "the first ranked cause if its PN is at least 0.5 (necessary in this episode), else none; "
+                "ranked: necessary causes first (release, perception and command before a block's pose offset, which "
+                "derives from what was seen and the misperceptions), then by PNS, then by PN",
             },
             "causes": causes,
-            "top_cause": causes[0]["variable"] if causes else None,
+            "top_cause": top["variable"] if top is not None else None,
+            "necessary_cause": top is not None,
             "top_separated": separated,
             "contrastive": contrastive,
             "summary": sentence(causes, contrastive, self.model),
@@ -438,28 +461,38 @@ class ExplainPlan:
             "deviation is below flips_below_m, a change of change_m (median and 10-90% over samples)",
         }
 
-    def _contrastive(self) -> dict[str, Any] | None:
+    def _contrastive(self, refined: bool = True) -> dict[str, Any] | None:
         if not self.grid_commands:
             return None
-        cands = []
         standing = self._stood_before("prior", self.request.grid_samples)
         n = int(standing.sum())
         if n == 0:
             return None
-        for c, cmd in enumerate(self.grid_commands):
-            stood = int(np.sum(~self.fell[("grid", ("grid", c))] & standing))
+        command_xy = self.model.command[:2]
+
+        def candidate(world: str, c: int, cmd: np.ndarray) -> dict[str, Any]:
+            stood = int(np.sum(~self.fell[(world, (world, c))] & standing))
             lo, hi = stats.wilson_interval(stood, n)
-            cands.append({"x": float(cmd[0]), "y": float(cmd[1]), "yaw": float(cmd[2]),
-                          "distance_m": float(np.hypot(*(cmd[:2] - self.model.command[:2]))),
-                          "p_stands": stood / n, "ci": [lo, hi]})
+            return {"x": float(cmd[0]), "y": float(cmd[1]), "yaw": float(cmd[2]),
+                    "distance_m": float(np.hypot(*(cmd[:2] - command_xy))), "p_stands": stood / n, "ci": [lo, hi]}
+
+        cands = [candidate("grid", c, cmd) for c, cmd in enumerate(self.grid_commands)]
+        refine = [candidate("refine", c, cmd) for c, cmd in enumerate(getattr(self, "refine_commands", []))
+                  if refined and ("refine", ("refine", c)) in self.fell]
         command = cands[0]
         thr = self.request.success_threshold
-        better = [c for c in cands[1:] if c["p_stands"] >= thr and c["p_stands"] > command["p_stands"]]
-        nearest = min(better, key=lambda c: (c["distance_m"], -c["p_stands"], c["x"], c["y"])) if better else None
+
+        def nearest(pool: list[dict[str, Any]]) -> dict[str, Any] | None:
+            better = [c for c in pool if c["p_stands"] >= thr and c["p_stands"] > command["p_stands"]]
+            return min(better, key=lambda c: (c["distance_m"], -c["p_stands"], c["x"], c["y"])) if better else None
+
+        near = nearest(cands[1:] + refine)
         best = max(cands, key=lambda c: (c["p_stands"], -c["distance_m"]))
-        return {"command": command, "nearest_success": nearest, "best": best, "threshold": thr,
-                "samples": n, "candidates": cands,
-                "meaning": "P(stands | z0, do(A = a)) over a grid around the command (prior worlds, common random numbers)"}
+        return {"command": command, "nearest_success": near, "nearest_on_grid": nearest(cands[1:]), "best": best,
+                "threshold": thr, "samples": n, "candidates": cands, "refined": refine,
+                "meaning": "P(stands | z0, do(A = a)) for the command and a grid over the whole top face of the "
+                "support (prior worlds, common random numbers); nearest_success is the smallest change of command "
+                "with P >= threshold found, after refining along the segment to the grid's nearest success"}
 
     def _picture(self) -> dict[str, Any] | None:
         if getattr(self, "picture_var", None) is None:

@@ -34,27 +34,39 @@ def deviation_summary(dev: np.ndarray) -> dict[str, Any]:
     }
 
 
+NECESSARY_PN = 0.5
+"""The headline cause must have been necessary in this episode: PN at least this."""
+
+PARTICIPLE = {"fell": "fallen", "stood": "stood"}
+OPPOSITE = {"fell": "stood", "stood": "fell"}
+
+
+def block_name(var: str) -> str:
+    return var.split(":", 1)[1]
+
+
 def label(var: str) -> str:
-    return {"actuation": "actuation noise (release error)", "sensor": "sensor noise (misperception, total effect)",
-            "action": "the commanded placement"}.get(var, f"the initial pose of block {var.split(':', 1)[-1]!r}")
+    fixed = {"actuation": "actuation noise (release error)", "sensor": "sensor noise (misperception, total effect)",
+             "action": "the commanded placement", "sensor_redecided": "sensor noise, robot decides again"}
+    if var in fixed:
+        return fixed[var]
+    if var.startswith("perception:"):
+        return f"block {block_name(var)!r} misperceived"
+    return f"the pose of block {block_name(var)!r} (with its load)"
 
 
 def nominal(var: str) -> str:
-    return {"actuation": "zero actuation noise", "sensor": "belief equals truth, action re-planned",
-            "action": "centred on the perceived top face"}.get(var, "centred over its supports")
+    fixed = {"actuation": "zero actuation noise", "sensor": "belief equals truth, action re-planned",
+             "action": "centred on the perceived top face",
+             "sensor_redecided": "belief equals truth, the robot's own policy chooses the command"}
+    if var in fixed:
+        return fixed[var]
+    if var.startswith("perception:"):
+        return "where it was seen, the rest as it truly was"
+    return "centred over its supports, its load moved with it"
 
 
-def distance_text(d: np.ndarray) -> str:
-    parts = []
-    if abs(d[0]) >= 5e-4:
-        parts.append(f"{abs(d[0]) * 100:.1f} cm {'right' if d[0] > 0 else 'left'}")
-    if abs(d[1]) >= 5e-4:
-        parts.append(f"{abs(d[1]) * 100:.1f} cm {'forward (+y)' if d[1] > 0 else 'back (-y)'}")
-    return (" and ".join(parts) or "0.0 cm") + " of the command"
-
-
-def _direction(mean_dev: list[float]) -> str:
-    d = np.array(mean_dev[:2])
+def _offset_text(d: np.ndarray) -> str:
     parts = []
     if abs(d[0]) >= 5e-4:
         parts.append(f"{abs(d[0]) * 100:.1f} cm {'right' if d[0] > 0 else 'left'}")
@@ -63,81 +75,127 @@ def _direction(mean_dev: list[float]) -> str:
     return " and ".join(parts)
 
 
+def distance_text(d: np.ndarray) -> str:
+    return (_offset_text(np.asarray(d)) or "0.0 cm") + " of the command"
+
+
 def cause_text(cause: dict[str, Any], model: Model) -> str:
+    """What the cause was, in this episode (its abducted value), in cm."""
     var = cause["variable"]
     v = cause["value"]
     # A direction only when the deviations agree on one: a mean offset well below the mean
     # magnitude means the samples scatter around the nominal (e.g. a shaky gripper).
     consistent = np.hypot(*v["mean"][:2]) >= 0.5 * v["magnitude_m"]["mean"]
-    where = _direction(v["mean"]) if consistent else None
-    size = f"{v['magnitude_m']['mean'] * 100:.1f} cm off"
+    where = _offset_text(np.array(v["mean"][:2])) if consistent else ""
+    size = f"{v['magnitude_m']['mean'] * 100:.1f} cm"
     if var == "actuation":
-        return f"the block was released {where or size} of the commanded pose" if where else \
-            f"the block was released {size} the commanded pose (in no consistent direction)"
-    if var == "sensor":
-        name = model.ep.tower.blocks[model.support].name
-        return (f"block {name!r} was misperceived: it really sat {where} of where it was seen" if where else
-                f"block {name!r} was misperceived by {v['magnitude_m']['mean'] * 100:.1f} cm (in no consistent direction)")
+        return (f"the block was released {where} of the commanded pose" if where else
+                f"the block was released {size} off the commanded pose (in no consistent direction)")
+    if var in ("sensor", "sensor_redecided") or var.startswith("perception:"):
+        name = model.ep.tower.blocks[model.support].name if not var.startswith("perception:") else block_name(var)
+        return (f"block {name!r} was not where the robot saw it: it really sat {where} of where it was seen"
+                if where else f"block {name!r} was misperceived by {size} (in no consistent direction)")
     if var == "action":
-        return f"the placement was commanded {where or size} of the top face's centre"
-    name = var.split(":", 1)[1]
-    return f"block {name!r} sat {where or size} of centre on its support"
+        return (f"the placement was commanded {where} of the top face's centre" if where else
+                f"the placement was commanded {size} off the top face's centre")
+    return f"block {block_name(var)!r} sat {where or size + ' off'} of centre on its support"
 
 
 def contrast_text(var: str) -> str:
+    """The contrast world, in words."""
     if var == "actuation":
         return "an accurate release"
     if var == "sensor":
-        return "accurate perception (and the placement re-planned on it)"
+        return "accurate perception (and the placement kept relative to the block it was placed on)"
+    if var == "sensor_redecided":
+        return "accurate perception and the robot choosing its placement again"
     if var == "action":
         return "a centred placement"
-    return f"block {var.split(':', 1)[1]!r} centred on its support"
+    if var.startswith("perception:"):
+        return f"block {block_name(var)!r} where the robot saw it (the rest as it truly was)"
+    return f"block {block_name(var)!r} centred on its support (the blocks it carries moved with it)"
 
 
+def _short(var: str) -> str:
+    if var == "actuation":
+        return "the release error"
+    if var in ("sensor", "sensor_redecided"):
+        return "the misperception"
+    if var == "action":
+        return "the commanded offset"
+    if var.startswith("perception:"):
+        return f"block {block_name(var)!r}'s misperception"
+    return f"block {block_name(var)!r}'s offset"
+
+
+def headline(causes: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The first ranked cause if it was necessary in this episode (PN >= 0.5), else None."""
+    if causes and (causes[0]["pn"]["value"] or 0.0) >= NECESSARY_PN:
+        return causes[0]
+    return None
+
+
+def rank_key(cause: dict[str, Any]) -> tuple:
+    """Necessary causes (PN >= 0.5) first: the exogenous ones (release, perception, the command) before a block's
+    pose offset, which is a function of what was seen and of the misperceptions (when a misperception was itself
+    necessary, it is the upstream cause); then by PNS, then by PN."""
+    pn = cause["pn"]["value"] or 0.0
+    necessary = pn >= NECESSARY_PN
+    derived = cause["variable"].startswith("block:")
+    return (not necessary, necessary and derived, -(cause["pns"]["value"] or 0.0), -pn, cause["variable"])
 
 
 def sentence(causes: list[dict[str, Any]], contrastive: dict[str, Any] | None, model: Model) -> str:
-    """The one-paragraph summary of an answer."""
+    """The summary: the headline cause, its necessity and sufficiency in plain words, the action search."""
     ep = model.ep
-    verb, other = ("fell", "stood") if ep.fell else ("stood", "fallen")
-    if not causes or not causes[0]["pns"]["value"]:
-        top_pn = max(causes, key=lambda c: c["pn"]["value"] or 0) if causes else None
-        if top_pn is None or not top_pn["pn"]["value"]:
-            text = f"No single explanation variable accounts for why the tower {verb}: setting any of them to its " \
-                   f"nominal value would not have changed the outcome."
+    verb = ep.outcome
+    other = PARTICIPLE[OPPOSITE[verb]]
+    top = headline(causes)
+    if top is None:
+        best = max(causes, key=lambda c: c["pn"]["value"] or 0.0) if causes else None
+        text = f"No single variable was necessary for the tower to {'fall' if ep.fell else 'stand'}: "
+        if best is None or not best["pn"]["value"]:
+            text += "setting any one of them to its contrast value would not have changed the outcome."
         else:
-            text = (f"The tower {verb}; {cause_text(top_pn, model)} was necessary for it in "
-                    f"{top_pn['pn']['value']:.0%} of consistent cases (PN {top_pn['pn']['value']:.2f}), "
-                    "but no cause is sufficient on its own (PNS 0).")
+            text += (f"setting any one of them to its contrast value would have changed the outcome in less than half "
+                     f"of the cases consistent with what was seen (at most {best['pn']['value']:.0%}, with "
+                     f"{contrast_text(best['variable'])}: PN {best['pn']['value']:.2f}).")
     else:
-        top = causes[0]
-        pn = top["pn"]["value"]
-        text = (f"The tower most likely {verb} because {cause_text(top, model)} "
-                f"(PNS {top['pns']['value']:.2f}); ")
-        if pn >= 0.5:
-            text += f"with {contrast_text(top['variable'])} it would have {other}"
+        var = top["variable"]
+        pn, ps, pns = top["pn"], top["ps"], top["pns"]
+        text = (f"The tower {verb} because {cause_text(top, model)}. "
+                f"It was necessary: with {contrast_text(var)} the tower would have {other} in {pn['value']:.0%} "
+                f"of the cases consistent with what was seen (PN {pn['value']:.2f}, 95% {pn['ci'][0]:.2f}-"
+                f"{pn['ci'][1]:.2f}).")
+        if ps["value"] is None:
+            text += " Whether it was sufficient was not estimated."
         else:
-            text += f"even with {contrast_text(top['variable'])} it would have {verb} in {1 - pn:.0%} of cases"
+            text += (f" It was {'' if ps['value'] >= 0.5 else 'not '}sufficient on its own: where the tower "
+                     f"{OPPOSITE[verb]} without it, {_short(var)} alone "
+                     f"would have made it {'fall' if ep.fell else 'stand'} in {ps['value']:.0%} of cases (PS "
+                     f"{ps['value']:.2f}; PNS {pns['value']:.2f}).")
         action = next((c for c in causes if c["variable"] == "action"), None)
-        if action is not None and top["variable"] != "action":
+        if action is not None and var != "action" and ep.fell:
             apn = action["pn"]["value"] or 0.0
             if action.get("trivial"):
-                text += "; the placement was already centred"
-            elif apn < 0.5:
-                text += "; centring the placement would not have helped"
+                text += " The placement was already centred."
+            elif apn < NECESSARY_PN:
+                text += f" Centring the placement would not have helped (PN {apn:.2f})."
             else:
-                text += f"; centring the placement would also have helped (PN {apn:.2f})"
-        text += "."
+                text += f" Centring the placement would also have helped (PN {apn:.2f})."
     if contrastive is not None and ep.fell:
         near = contrastive["nearest_success"]
         cmd = contrastive["command"]
         if near is not None:
             d = np.array([near["x"], near["y"]]) - model.command[:2]
-            text += (f" A search over actions would blame the action instead: commanding "
-                     f"{distance_text(d)} succeeds with P {near['p_stands']:.2f} "
-                     f"(P {cmd['p_stands']:.2f} as commanded).")
+            text += (f" The smallest change of command that would have succeeded: {distance_text(d)} "
+                     f"({np.hypot(*d) * 100:.1f} cm away; P(stands) {near['p_stands']:.2f} against "
+                     f"{cmd['p_stands']:.2f} as commanded).")
         elif cmd["p_stands"] >= contrastive["threshold"]:
-            text += (f" A search over actions finds the command itself was fine (P(stands) {cmd['p_stands']:.2f}).")
+            text += f" A search over actions finds the command itself was fine (P(stands) {cmd['p_stands']:.2f})."
+        else:
+            text += (f" No command on the top face reaches P(stands) {contrastive['threshold']:.2f} "
+                     f"(best {contrastive['best']['p_stands']:.2f}).")
     return text
 
 
@@ -183,8 +241,10 @@ def format_explanation(answer: dict[str, Any]) -> str:
     con = answer.get("contrastive")
     if con:
         cmd, near, best = con["command"], con["nearest_success"], con["best"]
-        lines.append(f"  action search ({len(con['candidates'])} commands x {con['samples']} samples): as commanded "
-                     f"P(stands) {cmd['p_stands']:.2f}; best ({best['x']:.4f}, {best['y']:.4f}) P {best['p_stands']:.2f}"
-                     + (f"; nearest with P >= {con['threshold']:.2f}: ({near['x']:.4f}, {near['y']:.4f}), "
-                        f"{near['distance_m'] * 100:.1f} cm away, P {near['p_stands']:.2f}" if near else ""))
+        lines.append(f"  action search ({len(con['candidates'])} commands over the top face x {con['samples']} samples): "
+                     f"as commanded P(stands) {cmd['p_stands']:.2f}; best ({best['x'] * 100:.1f}, {best['y'] * 100:.1f}) cm "
+                     f"P {best['p_stands']:.2f}"
+                     + (f"; smallest change with P >= {con['threshold']:.2f}: to ({near['x'] * 100:.1f}, "
+                        f"{near['y'] * 100:.1f}) cm, {near['distance_m'] * 100:.1f} cm away, P {near['p_stands']:.2f}"
+                        if near else ""))
     return "\n".join(lines)
