@@ -89,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=int, default=None, metavar="N",
                    help="with --min-accepted: at most N abduction samples in all (default 10 x --samples)")
     p.add_argument("--seed", type=int, default=defaults.SEED)
+    p.add_argument("--redecide", action="store_true",
+                   help="also let the robot decide again: its threshold-centroid placement policy re-run on the corrected "
+                        "belief of the first 20 consistent samples (the sensor_redecided cause; its cost in rollouts "
+                        "is reported)")
     _farm_arguments(p)
     p.add_argument("--json", action="store_true", help="print the answer as one JSON object")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
@@ -504,6 +508,8 @@ def cmd_explain(args: argparse.Namespace) -> int:
         with _progress(str(args.episode)) as bar:
             options = {k: v for k, v in (("min_accepted", args.min_accepted), ("max_samples", args.max_samples))
                        if v is not None}
+            if args.redecide:
+                options["redecide"] = True
             answer = client.explain(episode, samples=args.samples, seed=args.seed, backend=args.backend, progress=bar,
                                     **options)
     answer = {"episode_file": str(args.episode), **answer}

@@ -129,7 +129,7 @@ class Model:
         N = ws.shape[0]
         if var == "actuation":
             return wa.copy()
-        if var == "sensor":
+        if var in ("sensor", "sensor_redecided"):
             return ws[:, self.support, :].copy()
         if var == "action":
             return np.broadcast_to(self.command - self.centred, (N, 3)).copy()
@@ -145,7 +145,7 @@ class Model:
         """True when the variable sits at its contrast value in every sample: Y_x' = Y_x exactly."""
         if var == "actuation":
             return self.draws.actuation_pinned_at_zero
-        if var == "sensor" or var in self.perception_vars:
+        if var in ("sensor", "sensor_redecided") or var in self.perception_vars:
             return self.ep.sensor_noise.is_zero
         if var == "action":
             return not np.any(self.command - self.centred)

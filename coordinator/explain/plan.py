@@ -66,6 +66,7 @@ from stackcause.physics import RolloutOutcomes, Scene, SimSettings
 from ..plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step, sample_chunks
 from .abduction import consistent
 from .model import Model, variable_names
+from .policy import Redecisions
 from .request import PRIOR_BASE, ROUND_MARGIN, ExplainRequest
 from .text import deviation_summary, estimate, headline, label, nominal, quantiles, rank_key, sentence
 
@@ -99,8 +100,12 @@ class ExplainPlan:
         ep = request.episode
         self.model = Model(ep, request.seed)
         self.y = ep.fell
-        self.variables = list(request.variables or variable_names(ep))
+        redecided = ["sensor_redecided"] if request.redecide is not None and not ep.sensor_noise.is_zero else []
+        self.variables = list(request.variables or variable_names(ep) + redecided)
         self.active = [v for v in self.variables if not self.model.trivial(v)]
+        # Variables with necessity and sufficiency worlds; sensor_redecided has necessity worlds only (policy.py).
+        self.contrasted = [v for v in self.active if v != "sensor_redecided"]
+        self.redecide: Redecisions | None = None
         self._keys = 0
         self._pending: set[int] = set()
         self._planned = 0
@@ -149,7 +154,7 @@ class ExplainPlan:
         self.phase = "abduction"
         jobs = self._abduction_round(0, req.samples)
         prior = PRIOR_BASE + np.arange(req.contrast_samples)
-        for var in self.active:
+        for var in self.contrasted:
             zero = np.zeros((len(prior), 3))
             jobs += self._world("contrast", var, prior, m.poses(prior, posterior=False, var=var, value=zero), req.settings)
         grid_g = PRIOR_BASE + np.arange(req.grid_samples)
@@ -213,6 +218,8 @@ class ExplainPlan:
             return Step()
         self._pending.discard(job.key)
         self._done += job.rollouts
+        if self.redecide is not None and self.redecide.owns(job.key):
+            return self._redecision_result(job, outcomes)
         tag: WorldTag = job.tag
         key = (tag.world, (tag.world, tag.candidate) if tag.candidate is not None else tag.variable)
         pos = np.array(tag.samples)
@@ -262,7 +269,9 @@ class ExplainPlan:
         self.acc = acc
         self.phase = "twins"
         jobs: list[RolloutJob] = []
-        for var in self.active:
+        if "sensor_redecided" in self.active:
+            jobs += self._start_redecisions(acc)
+        for var in self.contrasted:
             zero = np.zeros((len(acc), 3))
             jobs += self._world("necessity", var, acc, m.poses(acc, posterior=True, var=var, value=zero), req.settings)
             contrast_fell = self.fell[("contrast", var)]
@@ -282,7 +291,7 @@ class ExplainPlan:
         self.phase = "flips"
         ranked = self._ranked()
         self.flip_vars = [c["variable"] for c in ranked[: req.flip_top] if c["pn"]["value"] and c["pn"]["value"] > 0
-                          and c["variable"] in self.active]
+                          and c["variable"] in self.contrasted]
         for var in self.flip_vars:
             nec = self.fell[("necessity", var)]
             flipped = self.acc[np.flatnonzero(nec != self.y)][: req.flip_samples]
@@ -297,7 +306,7 @@ class ExplainPlan:
         """Commands on the segment from the command to the grid's nearest success: a smaller change may do."""
         self.refine_commands: list[np.ndarray] = []
         found = self._contrastive(refined=False)
-        if found is None or found["nearest_success"] is None:
+        if found is None or found["nearest_success"] is None or not self.y:
             return []
         near = found["nearest_success"]
         target = np.array([near["x"], near["y"], near["yaw"]])
@@ -336,7 +345,7 @@ class ExplainPlan:
         """Factual and counterfactual worlds of one sample for the top cause, with final poses."""
         top = ranked[0]["variable"] if ranked else None
         self.picture_var = None
-        if top is None or top not in self.active:
+        if top is None or top not in self.contrasted:
             return []
         nec = self.fell[("necessity", top)]
         idx = np.flatnonzero(nec != self.y)
@@ -354,9 +363,43 @@ class ExplainPlan:
 
     # -- the answer -----------------------------------------------------------------
 
+    def _start_redecisions(self, acc: np.ndarray) -> list[RolloutJob]:
+        """The robot decides again on the corrected belief of the first accepted samples (policy.py)."""
+        options = self.request.redecide
+        assert options is not None
+
+        def new_key() -> int:
+            key = self._keys
+            self._keys += 1
+            self._pending.add(key)
+            return key
+
+        self.redecide = Redecisions(self.model, acc[: options.samples], options, self.request.settings, new_key)
+        jobs = self.redecide.start()
+        self._planned += sum(j.rollouts for j in jobs)
+        return jobs
+
+    def _redecision_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
+        assert self.redecide is not None
+        jobs, cancel = self.redecide.on_result(job, outcomes)
+        self._planned += sum(j.rollouts for j in jobs)
+        for key in cancel:
+            self._pending.discard(key)
+        if self.redecide.done and ("necessity", "sensor_redecided") not in self.fell:
+            g = self.redecide.samples
+            poses = self.model.poses(g, posterior=True, commands=self.redecide.commands())
+            jobs += self._world("necessity", "sensor_redecided", g, poses, self.request.settings)
+        if self._pending:
+            return Step(jobs=jobs, cancel=cancel)
+        return self._next_phase()
+
     def _estimates(self, var: str) -> dict[str, Any]:
         acc = self.acc
         M = int(self._stood_before("prior", self.request.contrast_samples).sum())
+        if var == "sensor_redecided" and var in self.active:
+            nec = self.fell[("necessity", var)]
+            return {"pn": estimate(int(np.sum(nec != self.y)), len(nec)), "ps": estimate(None, 0),
+                    "pns": estimate(None, 0), "trivial": False}
         if var not in self.active:
             # X is at its contrast value in every sample: the counterfactual world is the factual one.
             return {"pn": estimate(0, len(acc)), "ps": estimate(None, 0), "pns": estimate(0, M), "trivial": True}
@@ -432,6 +475,7 @@ class ExplainPlan:
             "rollouts": rollouts,
             "worlds": self._world_counts(),
             "support_block": ep.tower.blocks[self.model.support].name,
+            "redecide": self.redecide.summary(self.model.command) if self.redecide is not None else None,
         }
 
     def _given_standing_summary(self) -> dict[str, Any] | None:
@@ -486,9 +530,10 @@ class ExplainPlan:
             better = [c for c in pool if c["p_stands"] >= thr and c["p_stands"] > command["p_stands"]]
             return min(better, key=lambda c: (c["distance_m"], -c["p_stands"], c["x"], c["y"])) if better else None
 
-        near = nearest(cands[1:] + refine)
+        # A command that already reached the threshold needs no change (noise between candidates is not a change).
+        near = nearest(cands[1:] + refine) if command["p_stands"] < thr else None
         best = max(cands, key=lambda c: (c["p_stands"], -c["distance_m"]))
-        return {"command": command, "nearest_success": near, "nearest_on_grid": nearest(cands[1:]), "best": best,
+        return {"command": command, "nearest_success": near, "nearest_on_grid": nearest(cands[1:]) if command["p_stands"] < thr else None, "best": best,
                 "threshold": thr, "samples": n, "candidates": cands, "refined": refine,
                 "meaning": "P(stands | z0, do(A = a)) for the command and a grid over the whole top face of the "
                 "support (prior worlds, common random numbers); nearest_success is the smallest change of command "

@@ -11,6 +11,7 @@ from stackcause.physics import SimSettings
 from ..episodes import Episode, parse_episode
 from ..requests import MAX_SEED, Limits, backend_field, check_fields, float_field, int_field, settings_field
 from .model import variable_names
+from .policy import RedecideOptions, parse_redecide
 
 PRIOR_BASE = 2**37
 """Sample indices of the prior (contrast) worlds start here, disjoint from the episode's."""
@@ -18,7 +19,7 @@ PRIOR_BASE = 2**37
 _REQUEST_FIELDS = {
     "v", "episode", "samples", "contrast_samples", "seed", "backend", "settings", "variables",
     "flip_samples", "flip_rounds", "flip_top", "grid", "grid_samples", "success_threshold", "given_standing",
-    "min_accepted", "max_samples",
+    "min_accepted", "max_samples", "redecide",
 }
 ROUND_MARGIN = 1.25  # a further abduction round asks for this much more than the acceptance rate says
 MAX_SAMPLES_FACTOR = 10  # default max_samples: this many times samples (within the configured limit)
@@ -42,6 +43,7 @@ class ExplainRequest:
     given_standing: bool = True  # every world's true tower stood before the placement (the robot saw it standing)
     min_accepted: int | None = None  # draw further abduction rounds until this many samples are consistent
     max_samples: int | None = None  # ... or this many were drawn in all
+    redecide: RedecideOptions | None = None  # the robot decides again on the corrected belief (policy.py)
 
 
 def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
@@ -49,8 +51,9 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
     episode = parse_episode(data["episode"], limits)
     samples = int_field(data, "samples", 1000, 1, limits.max_explain_samples, limit_name="max_explain_samples")
     variables = data.get("variables")
+    redecide = parse_redecide(data, limits)
     if variables is not None:
-        known = variable_names(episode)
+        known = variable_names(episode) + (["sensor_redecided"] if redecide else [])
         if not isinstance(variables, list) or not variables or not all(isinstance(v, str) for v in variables):
             raise InvalidInput("must be a non-empty list of variable names", field="variables")
         for k, v in enumerate(variables):
@@ -89,5 +92,6 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
         given_standing=given_standing,
         min_accepted=min_accepted,
         max_samples=max_samples,
+        redecide=redecide,
     )
 

@@ -124,8 +124,8 @@ def _short(var: str) -> str:
     if var == "action":
         return "the commanded offset"
     if var.startswith("perception:"):
-        return f"block {block_name(var)!r}'s misperception"
-    return f"block {block_name(var)!r}'s offset"
+        return f"the misperception of block {block_name(var)!r}"
+    return f"the offset of block {block_name(var)!r}"
 
 
 def headline(causes: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -165,8 +165,8 @@ def sentence(causes: list[dict[str, Any]], contrastive: dict[str, Any] | None, m
         pn, ps, pns = top["pn"], top["ps"], top["pns"]
         text = (f"The tower {verb} because {cause_text(top, model)}. "
                 f"It was necessary: with {contrast_text(var)} the tower would have {other} in {pn['value']:.0%} "
-                f"of the cases consistent with what was seen (PN {pn['value']:.2f}, 95% {pn['ci'][0]:.2f}-"
-                f"{pn['ci'][1]:.2f}).")
+                f"of the cases consistent with what was seen (PN {pn['value']:.2f}, 95% interval "
+                f"{pn['ci'][0]:.2f}-{pn['ci'][1]:.2f}).")
         if ps["value"] is None:
             text += " Whether it was sufficient was not estimated."
         else:
@@ -234,6 +234,13 @@ def format_explanation(answer: dict[str, Any]) -> str:
             lines.append(f"       flips once below {f['flips_below_m']['median'] * 100:.2f} cm: a change of "
                          f"{f['change_m']['median'] * 100:.2f} cm (10-90%: {f['change_m']['p10'] * 100:.2f}-"
                          f"{f['change_m']['p90'] * 100:.2f} cm, {f['samples']} samples)")
+    red = answer.get("redecide")
+    if red:
+        pol = red["policy"]
+        lines.append(f"  the robot decided again on {red['samples']} corrected beliefs (threshold-centroid, grid {pol['grid']}, "
+                     f"threshold {pol['threshold']:g}, {pol['samples_per_candidate']} samples per candidate): "
+                     f"{red['rollouts']} rollouts; its command moved by {red['command_change_m']['median'] * 100:.1f} cm "
+                     "(median)")
     sep = answer.get("top_separated")
     if sep is not None:
         lines.append("  the top cause is " + ("separated from the next with 95% confidence" if sep
