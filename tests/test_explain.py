@@ -72,7 +72,7 @@ def test_large_actuation_noise_with_a_centred_command_ranks_actuation_first(back
     assert answer["top_cause"] == "actuation"
     assert causes["actuation"]["pn"]["value"] >= 0.9
     assert causes["action"]["trivial"] and causes["action"]["pn"]["value"] == 0.0  # already centred
-    assert answer["summary"].startswith("The tower most likely fell because the block was released")
+    assert answer["summary"].startswith("The tower fell because the block was released")
     assert answer["accepted"] == answer["effective_sample_size"] > 0
 
 
@@ -87,19 +87,20 @@ def test_a_command_past_the_edge_with_no_noise_ranks_the_action_first(backend):
     # The block tips once its centre passes the edge, 2.5 cm from the centre: 3.5 cm needs about 1 cm less.
     flip = causes["action"]["flip"]
     assert 0.022 <= flip["flips_below_m"]["median"] <= 0.027
-    assert "centred placement it would have stood" in answer["summary"]
+    assert "with a centred placement the tower would have stood" in answer["summary"]
 
 
-def test_a_misperceived_block_ranks_sensor_noise_first(backend):
+def test_a_misperceived_block_ranks_its_misperception_first(backend):
     # The base was seen at x = 0 but the sensor is poor: given that the centred
     # placement fell, the base was really far from where it was seen.
     ep = episode([cube("base")], sensor=0.02, actuation=0.0005)
     answer = explain(backend, ep, samples=40, contrast_samples=30, **SMALL)
     causes = by_variable(answer)
-    assert answer["top_cause"] == "sensor"
-    assert causes["sensor"]["pn"]["value"] >= 0.9
-    assert causes["sensor"]["value"]["magnitude_m"]["mean"] > 0.02  # abducted misperception beyond the 2.5 cm edge
-    assert "misperceived" in answer["summary"]
+    assert answer["top_cause"] in ("perception:base", "sensor")  # the base is the block placed on: both name it
+    for var in ("perception:base", "sensor"):
+        assert causes[var]["pn"]["value"] >= 0.9
+        assert causes[var]["value"]["magnitude_m"]["mean"] > 0.02  # abducted misperception beyond the 2.5 cm edge
+    assert answer["summary"].startswith("The tower fell because block 'base' was misperceived by")  # any direction
 
 
 # --- the 1-D toy against numerical integration --------------------------------------
@@ -186,7 +187,8 @@ def test_the_answer_does_not_depend_on_the_order_results_arrive_in(backend):
     reference = run_plan(ExplainPlan(request, job_rollouts=7), backend)
     shuffled = run_shuffled(ExplainPlan(request, job_rollouts=7), backend, seed=3)
     assert shuffled == reference
-    assert reference["accepted"] > 0 and len(reference["causes"]) == 4  # actuation, sensor, action, block:b1
+    # actuation, sensor, action, perception:b0, perception:b1, block:b1
+    assert reference["accepted"] > 0 and len(reference["causes"]) == 6
 
 
 # --- the tower stood before the placement ---------------------------------------------------
@@ -304,3 +306,166 @@ def test_one_and_two_farm_workers_give_the_in_process_answer(backend):
     for answer in answers:
         got = {k: v for k, v in answer.items() if k not in ("elapsed_s", "query_id")}
         assert json.loads(json.dumps(got)) == json.loads(json.dumps(reference))
+
+
+# --- planted causes of each type, on both engines (issue 12) ----------------------------------
+
+from stackcause.coordinator.explain import Model  # noqa: E402
+from stackcause.coordinator.explain.text import sentence  # noqa: E402
+from stackcause.coordinator.episodes import parse_episode  # noqa: E402
+from stackcause.physics import SimSettings  # noqa: E402
+
+ENGINES = ["mujoco", "pybullet"]
+
+
+@pytest.fixture(scope="module", params=ENGINES)
+def engine(request):
+    with create_backend(request.param) as be:
+        yield be
+
+
+def certified_explain(backend, ep: dict, **request) -> dict:
+    return run_plan(PLANNERS["explain"]({"episode": ep, **request}, Limits(), 64), backend)
+
+
+def seen_world(ep: dict) -> np.ndarray:
+    """The tower exactly as seen with the block released exactly at the command, settled."""
+    from stackcause import geometry
+
+    model = Model(parse_episode(ep, Limits()), 0)
+    placed = np.zeros((1, 7))
+    placed[0, :2] = model.command[:2]
+    placed[0, 3:7] = geometry.yaw_quat(np.array(model.command[2]))
+    return geometry.settle_heights(model.sizes, np.concatenate([model.z0, placed])[None])
+
+
+def check_story(backend, ep: dict, shift: tuple[int, float]) -> None:
+    """The true world (block ``shift[0]`` moved by ``shift[1]`` in x) falls, the seen world stands, here."""
+    from stackcause import geometry
+
+    model = Model(parse_episode(ep, Limits()), 0)
+    seen = seen_world(ep)
+    truth = seen.copy()
+    truth[0, shift[0], 0] += shift[1]
+    truth = geometry.settle_heights(model.sizes, truth)
+    out = backend.simulate(model.scene, np.concatenate([truth, seen]), SimSettings())
+    assert list(out.fell) == [True, False]
+
+
+def test_a_misperceived_bottom_block_is_named_not_the_offset_the_robot_saw(engine):
+    # Issue 12's case: the bottom block truly 1 cm left of where it was seen, exact release (logged). The
+    # blocks above were seen correctly (b2 sits 2 cm right of b0's seen centre). The old answer blamed b2.
+    ep = episode([cube("b0"), cube("b1", x=0.012, level=1), cube("b2", x=0.020, level=2)], action_x=0.020,
+                 sensor=0.004, actuation=0.003, evidence={"release_pose": {"x": 0.020, "y": 0.0}})
+    check_story(engine, ep, (0, -0.010))
+    answer = certified_explain(engine, ep, samples=200, contrast_samples=20, grid=0, flip_top=0, min_accepted=8,
+                               max_samples=800)
+    causes = by_variable(answer)
+    assert answer["top_cause"] == "perception:b0"
+    assert causes["perception:b0"]["pn"]["value"] >= 0.9
+    assert causes["perception:b0"]["value"]["mean"][0] < -0.005  # abducted: truly left of where it was seen
+    assert answer["summary"].startswith("The tower fell because block 'b0' was not where the robot saw it: it really "
+                                        "sat")
+    assert "It was necessary" in answer["summary"] and "sufficient" in answer["summary"]
+
+
+def test_a_release_slip_is_named_on_both_engines(engine):
+    ep = episode([cube("b0"), cube("b1", level=1)], actuation=0.012, sensor=0.0005)
+    answer = certified_explain(engine, ep, samples=40, contrast_samples=20, grid=0, flip_top=0)
+    assert answer["top_cause"] == "actuation"
+    assert by_variable(answer)["actuation"]["pn"]["value"] >= 0.9
+    assert "the block was released" in answer["summary"]
+
+
+def test_a_bad_command_is_named_and_the_search_covers_the_top_face(engine):
+    # A command 2.8 cm off a leaning tower's top centre (past its edge), exact perception and release.
+    ep = episode([cube("b0"), cube("b1", x=0.008, level=1)], action_x=0.036, sensor=0.0005, actuation=0.0005)
+    model = Model(parse_episode(ep, Limits()), 0)
+    centred = seen_world({**ep, "action": {"x": 0.008, "y": 0.0}})
+    assert list(engine.simulate(model.scene, np.concatenate([seen_world(ep), centred]), SimSettings()).fell) == [True, False]
+    answer = certified_explain(engine, ep, samples=12, contrast_samples=8, grid=5, grid_samples=6, flip_top=0)
+    assert answer["top_cause"] == "action"
+    con = answer["contrastive"]
+    centre = np.array([0.008, 0.0])
+    dist = [np.hypot(c["x"] - centre[0], c["y"] - centre[1]) for c in con["candidates"]]
+    assert min(dist) < 1e-9  # the top face's centre is searched
+    assert max(dist) > 0.015  # and its edges
+    near = con["nearest_success"]
+    assert near is not None and near["distance_m"] < 0.015  # 2.8 cm off, the edge 2.5 cm: a move back of about 1 cm suffices
+    assert "The smallest change of command that would have succeeded" in answer["summary"]
+    assert " m " not in answer["summary"] and "cm" in answer["summary"]
+
+
+def test_a_tower_that_stood_has_no_single_necessary_cause(engine):
+    # Issue 12's case: a command 1 cm off-centre that stood. Centring b1 must carry b2 and the block with it.
+    ep = episode([cube("b0"), cube("b1", x=0.011, level=1), cube("b2", x=0.011, level=2)], action_x=0.021,
+                 sensor=0.002, actuation=0.003, outcome="stood")
+    answer = certified_explain(engine, ep, samples=30, contrast_samples=20, grid=0, flip_top=0)
+    assert answer["top_cause"] is None and answer["necessary_cause"] is False
+    assert answer["summary"].startswith("No single variable was necessary for the tower to stand")
+    assert by_variable(answer)["block:b1"]["pn"]["value"] < 0.5
+
+
+@pytest.mark.parametrize("check", ["released", "fell"])
+def test_check_story_can_fail(engine, check):
+    # The precondition helper is not vacuous: a seen world that stands is not a falling truth.
+    ep = episode([cube("b0"), cube("b1", level=1)])
+    with pytest.raises(AssertionError):
+        check_story(engine, ep, (0, 0.0) if check == "released" else (1, 0.001))
+
+
+def test_a_block_contrast_carries_its_load_and_the_release():
+    ep = parse_episode(episode([cube("b0"), cube("b1", x=0.011, level=1), cube("b2", x=0.011, level=2)],
+                               action_x=0.021, sensor=0.0, actuation=0.0, outcome="stood"), Limits())
+    model = Model(ep, 0)
+    factual = model.poses(np.array([0]), posterior=True)[0]
+    centred = model.poses(np.array([0]), posterior=True, var="block:b1", value=np.zeros((1, 3)))[0]
+    shift = centred[:, 0] - factual[:, 0]
+    assert shift[0] == 0.0 and shift[1:] == pytest.approx([-0.011] * 3)  # b1, b2 and the placed block moved
+    assert centred[:, 2] == pytest.approx(factual[:, 2])  # nothing taken out from under its load
+    # Misperception of block k: k where it was seen, the rest where it truly was, the command unchanged.
+    noisy = Model(parse_episode(episode([cube("b0"), cube("b1", level=1)], sensor=0.003), Limits()), 0)
+    f = noisy.poses(np.arange(3), posterior=True)
+    c = noisy.poses(np.arange(3), posterior=True, var="perception:b0", value=np.zeros((3, 3)))
+    assert c[:, 0, :2] == pytest.approx(np.zeros((3, 2)))
+    assert c[:, 1:, :2] == pytest.approx(f[:, 1:, :2])
+
+
+def test_the_sentence_is_grammatical_and_the_headline_was_necessary():
+    model = Model(parse_episode(episode([cube("b0"), cube("b1", level=1)], sensor=0.003, actuation=0.005), Limits()), 0)
+
+    def cause(var, pn, pns):
+        est = lambda v: {"value": v, "ci": [max(0, v - 0.1), min(1, v + 0.1)], "samples": 50}  # noqa: E731
+        return {"variable": var, "pn": est(pn), "ps": est(pns), "pns": est(pns),
+                "value": {"mean": [0.01, 0.0, 0.0], "magnitude_m": {"mean": 0.01}}}
+
+    from stackcause.coordinator.explain.text import headline, rank_key
+
+    # Issue 12's case: a population-level PNS would put actuation (PN 0.46) above a necessary cause.
+    causes = sorted([cause("actuation", 0.46, 0.40), cause("block:b1", 0.61, 0.20)], key=rank_key)
+    assert headline(causes)["variable"] == "block:b1"
+    causes = sorted([cause("actuation", 0.46, 0.40), cause("sensor", 0.30, 0.10)], key=rank_key)
+    assert headline(causes) is None
+    text = sentence(causes, None, model)
+    assert text.startswith("No single variable was necessary for the tower to fall")
+    assert "46%" in text
+    text = sentence([cause("actuation", 0.9, 0.5)], None, model)
+    assert "would have stood in 90%" in text and "would have fell" not in text
+    assert "released 1.0 cm right" in text
+
+
+def test_the_robot_can_decide_again_on_the_corrected_belief(backend):
+    ep = episode([cube("base")], sensor=0.012, actuation=0.0005)
+    answer = explain(backend, ep, samples=30, contrast_samples=10, grid=0, flip_top=0,
+                     redecide={"grid": 3, "samples_per_candidate": 6, "samples": 3})
+    causes = by_variable(answer)
+    red = answer["redecide"]
+    assert red["samples"] == min(3, answer["accepted"]) and red["rollouts"] > 0
+    assert causes["sensor_redecided"]["pn"]["samples"] == red["samples"]
+    assert causes["sensor_redecided"]["ps"]["value"] is None and causes["sensor_redecided"]["pns"]["value"] is None
+    assert answer["rollouts"] >= red["rollouts"] + answer["worlds"]["necessity"]
+    # Re-deciding on the truth puts the block back over the true base: it stands.
+    assert causes["sensor_redecided"]["pn"]["value"] >= 0.5
+    with pytest.raises(InvalidInput) as info:
+        parse_explain({"episode": ep, "redecide": {"grid": 0}}, Limits())
+    assert info.value.field == "redecide.grid"
