@@ -527,7 +527,9 @@ class ExplainPlan:
         thr = self.request.success_threshold
 
         def nearest(pool: list[dict[str, Any]]) -> dict[str, Any] | None:
-            better = [c for c in pool if c["p_stands"] >= thr and c["p_stands"] > command["p_stands"]]
+            # At or over the threshold, and better than the command beyond its own sampling noise (the
+            # candidate's 95% lower bound above the command's estimate): a change, not a coin toss.
+            better = [c for c in pool if c["p_stands"] >= thr and c["ci"][0] > command["p_stands"]]
             return min(better, key=lambda c: (c["distance_m"], -c["p_stands"], c["x"], c["y"])) if better else None
 
         # A command that already reached the threshold needs no change (noise between candidates is not a change).
