@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             answer, wall = run(request, backend, client)
             top = answer["causes"][0]
             row = {"blocks": n_blocks, "accepted": answer["accepted"], "rollouts": answer["rollouts"],
-                   "wall_s": wall, "top": top["variable"], "pns": top["pns"]["value"], "worlds": answer["worlds"]}
+                   "wall_s": wall, "top": top["variable"], "pns": top["pns"]["value"], "worlds": answer["worlds"],
+                   "headline": answer["top_cause"]}
             figures["per_episode"].append(row)
             print(f"{n_blocks:>2d} blocks  {row['accepted']:8d} {row['rollouts']:9d} {wall:7.1f} "
                   f"{row['rollouts'] / wall:10.0f}  {top['variable']} ({top['pns']['value']:.2f})  {answer['worlds']}",

@@ -50,6 +50,8 @@ def score(planted: list[dict[str, Any]], engine: str, args: argparse.Namespace, 
             except ContradictoryEvidence as exc:
                 top, error, rollouts, accepted, ranked = "error", exc.message, 0, 0, []
             row = {"name": p["name"], "cause": p["cause"], "identifiable": p["identifiable"], "engine": engine,
+                   "level": p.get("level"), "blocks": len(p["episode"]["tower"]["blocks"]),
+                   "placed_mass_kg": p["episode"]["block"]["mass"],
                    "expected": p["expected"], "top": top, "right": top in p["expected"], "rollouts": rollouts,
                    "accepted": accepted, "ranked": ranked, "error": error,
                    "wall_s": time.perf_counter() - started}
@@ -107,8 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     for engine in sorted({r["engine"] for r in rows}):
         sel = [r for r in rows if r["engine"] == engine]
         print(f"{engine}: {sum(r['rollouts'] for r in sel)} rollouts, {sum(r['wall_s'] for r in sel):.0f} s")
+    wrong = [r for r in rows if not r["right"]]
+    for r in wrong:
+        print(f"  wrong: {r['engine']} {r['name']} (identifiable {r['identifiable']}): top {r['top']}, expected "
+              f"{r['expected']}; ranked {[(v, round(pn or 0, 2), round(pns or 0, 2)) for v, pn, pns in r['ranked']]}")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+        args.json.write_text(json.dumps({"planted": planted, "rows": rows}, indent=1))
     return 0
 
 
