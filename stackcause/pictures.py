@@ -183,7 +183,8 @@ def explanation_picture(episode: dict[str, Any], answer: dict[str, Any], path: s
     ax.set_xticklabels([c["variable"] for c in causes], rotation=20, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("probability (95% interval)")
-    ax.set_title(f"causes, ranked by PNS ({answer['accepted']} consistent samples)", fontsize=10)
+    ax.set_title(f"causes: necessary ones (PN >= 0.5) first, then by PNS ({answer['accepted']} consistent samples)",
+                 fontsize=10)
     ax.legend(fontsize=8)
     if picture is not None:
         base = parse_tower(episode["tower"])
