@@ -34,7 +34,8 @@ from .planted import CAUSES, generate
 
 def explain_request(episode: dict[str, Any], args: argparse.Namespace, seed: int) -> dict[str, Any]:
     return {"episode": episode, "samples": args.samples, "contrast_samples": args.contrast_samples, "seed": seed,
-            "grid": 0, "flip_top": 0, "min_accepted": args.min_accepted, "max_samples": args.max_samples}
+            "grid": 0, "flip_top": 0, "min_accepted": args.min_accepted, "max_samples": args.max_samples,
+            "physics_only": args.physics_only}
 
 
 def score(planted: list[dict[str, Any]], engine: str, args: argparse.Namespace, seed: int, log=None) -> list[dict]:
@@ -92,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--contrast-samples", type=int, default=60)
     parser.add_argument("--min-accepted", type=int, default=20)
     parser.add_argument("--max-samples", type=int, default=1200)
+    parser.add_argument("--physics-only", action="store_true",
+                        help="simulate every outcome (by default the static oracle certifies most of them)")
     parser.add_argument("--episodes", type=Path, default=None, help="read planted episodes from this file instead")
     parser.add_argument("--json", type=Path, default=None, help="write every row here")
     args = parser.parse_args(argv)
@@ -104,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     for engine in args.engines.split(","):
         rows += score(planted, engine, args, args.seed, log=say)
     print(f"{len(planted)} planted episodes (seed {args.seed}), {args.samples} samples, {args.contrast_samples} prior "
-          f"worlds, min_accepted {args.min_accepted}, max_samples {args.max_samples}")
+          f"worlds, min_accepted {args.min_accepted}, max_samples {args.max_samples}"
+          + (", physics only" if args.physics_only else ", certified outcomes"))
     print(table(rows))
     for engine in sorted({r["engine"] for r in rows}):
         sel = [r for r in rows if r["engine"] == engine]

@@ -469,3 +469,13 @@ def test_the_robot_can_decide_again_on_the_corrected_belief(backend):
     with pytest.raises(InvalidInput) as info:
         parse_explain({"episode": ep, "redecide": {"grid": 0}}, Limits())
     assert info.value.field == "redecide.grid"
+
+
+def test_physics_only_simulates_every_outcome(backend):
+    ep = episode([cube("b0"), cube("b1", level=1)], actuation=0.012, sensor=0.0005)
+    request = {"samples": 12, "contrast_samples": 6, "grid": 0, "flip_top": 0}
+    certified = certified_explain(backend, ep, **request)
+    simulated = certified_explain(backend, ep, physics_only=True, **request)
+    assert certified["certification"]["certified"] > 0
+    assert simulated.get("certification") is None
+    assert simulated["top_cause"] == certified["top_cause"] == "actuation"

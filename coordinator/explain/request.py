@@ -9,7 +9,7 @@ from stackcause.errors import InvalidInput
 from stackcause.physics import SimSettings
 
 from ..episodes import Episode, parse_episode
-from ..requests import MAX_SEED, Limits, backend_field, check_fields, float_field, int_field, settings_field
+from ..requests import MAX_SEED, Limits, backend_field, bool_field, check_fields, float_field, int_field, settings_field
 from .model import variable_names
 from .policy import RedecideOptions, parse_redecide
 
@@ -19,7 +19,7 @@ PRIOR_BASE = 2**37
 _REQUEST_FIELDS = {
     "v", "episode", "samples", "contrast_samples", "seed", "backend", "settings", "variables",
     "flip_samples", "flip_rounds", "flip_top", "grid", "grid_samples", "success_threshold", "given_standing",
-    "min_accepted", "max_samples", "redecide",
+    "min_accepted", "max_samples", "redecide", "physics_only",
 }
 ROUND_MARGIN = 1.25  # a further abduction round asks for this much more than the acceptance rate says
 MAX_SAMPLES_FACTOR = 10  # default max_samples: this many times samples (within the configured limit)
@@ -44,6 +44,7 @@ class ExplainRequest:
     min_accepted: int | None = None  # draw further abduction rounds until this many samples are consistent
     max_samples: int | None = None  # ... or this many were drawn in all
     redecide: RedecideOptions | None = None  # the robot decides again on the corrected belief (policy.py)
+    physics_only: bool = False  # simulate every outcome, certify none (coordinator/certify.py)
 
 
 def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
@@ -93,5 +94,6 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
         min_accepted=min_accepted,
         max_samples=max_samples,
         redecide=redecide,
+        physics_only=bool_field(data, "physics_only", False),
     )
 
