@@ -25,25 +25,15 @@ share their exogenous draws (design.md section 1):
 4. **Flips**: for the top causes, per accepted sample that flipped, bisection
    over a scale s of the abducted deviation (``x' + s (x - x')``) for the
    largest deviation that still flips the outcome; run as further jobs.
-5. **Contrastive search**: P(stands | z0, do(A = a)) over a small grid of
-   commands around the episode's command (common random numbers over prior
-   worlds), and the nearest command that would have stood with high
-   probability: what a search over actions would blame.
+5. **Contrastive search**: P(stands | z0, do(A = a)) for the command and a grid
+   over the whole top face of the support (common random numbers over prior
+   worlds), refined along the segment to the grid's nearest success: the
+   smallest change of command that would have succeeded.
+6. **Ranking**: necessary causes (PN >= 0.5) first, then by PNS; the headline
+   is the first cause only if it was necessary (text.py).
 
-Explanation variables and their contrast values (x'):
-
-- ``actuation``: Wa = 0 (the block released exactly at the command).
-- ``sensor``: belief equals truth. Sensor noise acts only through the action,
-  so the action is *re-planned*: the command is kept relative to the perceived
-  supporting block and moved with it onto the true block. The answer is the
-  **total effect** (with the action held fixed the world would be unchanged:
-  the direct effect is zero by construction).
-- ``action``: the commanded x, y moved to the centre of the perceived top face
-  of the supporting block (yaw kept). The placement planner's own choice is
-  not used (the placement query is built separately); the centred placement is
-  the nominal contrast.
-- ``block:<name>`` for each block resting on other blocks: x, y centred over
-  its supports (orientation kept; every other block stays where it is).
+The explanation variables and their contrast worlds are in :mod:`.model`; the
+robot deciding again (``sensor_redecided``) in :mod:`.policy`.
 
 Every world is an ordinary rollout job tagged with its world and variable. The
 answer depends only on the outcomes by sample index: phases start when every
