@@ -154,8 +154,14 @@ def settle_heights(sizes: np.ndarray, poses: np.ndarray, beside: np.ndarray | No
     axes = footprint_axes(sizes[None], q)  # (N, n, 2, 2)
     xy = poses[..., :2]
     top = np.zeros(poses.shape[:2])
+    # Every pair's overlap in one call: (N, n, n), row i (the upper-listed block) against column j. A block
+    # moved sideways (side-by-side pairs) gets its row and column recomputed after it moves.
+    carries = _overlaps(xy, axes)
+    if beside is not None:
+        carries &= ~beside[None]
     for i in range(n):
-        if beside is not None:
+        if beside is not None and beside[i, :i].any():
+            moved_any = False
             for _ in range(4):  # a few passes for chains of neighbours
                 moved = False
                 for j in np.flatnonzero(beside[i, :i]):
@@ -163,18 +169,51 @@ def settle_heights(sizes: np.ndarray, poses: np.ndarray, beside: np.ndarray | No
                     push = depth > OVERLAP_EPS_M
                     if np.any(push):
                         xy[push, i] += direction[push] * depth[push, None]
-                        moved = True
+                        moved = moved_any = True
                 if not moved:
                     break
-        base = np.zeros(poses.shape[0])
-        for j in range(i):
-            if beside is not None and beside[i, j]:
-                continue
-            depth = footprint_overlap_depth(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
-            base = np.where(depth > OVERLAP_EPS_M, np.maximum(base, top[:, j]), base)
+            if moved_any:  # block i's overlaps changed: with the blocks below it and with those above
+                below = footprint_overlap_depth(xy[:, i, None], axes[:, i, None], xy[:, :i], axes[:, :i])
+                carries[:, i, :i] = (below > OVERLAP_EPS_M) & ~beside[None, i, :i]
+                above = footprint_overlap_depth(xy[:, i + 1:], axes[:, i + 1:], xy[:, i, None], axes[:, i, None])
+                carries[:, i + 1:, i] = (above > OVERLAP_EPS_M) & ~beside[None, i + 1:, i]
+        if i:
+            base = np.max(np.where(carries[:, i, :i], top[:, :i], 0.0), axis=1)
+        else:
+            base = np.zeros(poses.shape[0])
         poses[:, i, 2] = base + hz[:, i]
         top[:, i] = base + 2 * hz[:, i]
     return poses[0] if single else poses
+
+
+def _overlaps(xy: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """``(N, n, n)`` bool: footprint i overlaps footprint j by more than :data:`OVERLAP_EPS_M` (every pair at once)."""
+    return pairwise_overlap_depth(xy, axes) > OVERLAP_EPS_M
+
+
+def pairwise_overlap_depth(xy: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """``(N, n, n)``: :func:`footprint_overlap_depth` of footprint i (row) against footprint j (column) for every pair
+    of the ``n`` footprints ``xy`` ``(N, n, 2)``, ``axes`` ``(N, n, 2, 2)`` at once, bit for bit the same values.
+
+    Each block's unit axes and every block's projected half-extent on them are computed once per block pair
+    rather than once per pair and axis, which is what keeps settling a tall tower cheap."""
+    ax, ay = axes[..., 0], axes[..., 1]  # (N, n, 2 axes)
+    norm = np.sqrt(ax * ax + ay * ay)
+    safe = np.where(norm > 0, norm, 1.0)
+    ux, uy = ax / safe, ay / safe  # (N, n, 2): unit axis k of block c
+    # proj[b, c, k]: half-extent of footprint b projected on unit axis k of footprint c
+    a0x, a0y = ax[:, :, None, 0, None], ay[:, :, None, 0, None]
+    a1x, a1y = ax[:, :, None, 1, None], ay[:, :, None, 1, None]
+    vx, vy = ux[:, None], uy[:, None]
+    proj = np.abs(a0x * vx + a0y * vy) + np.abs(a1x * vx + a1y * vy)  # (N, n(b), n(c), 2)
+    own = np.diagonal(proj, axis1=1, axis2=2).swapaxes(-1, -2)  # (N, n, 2): b on its own axes
+    dx = xy[:, :, None, 0] - xy[:, None, :, 0]  # (N, n(i), n(j)): centre i minus centre j
+    dy = xy[:, :, None, 1] - xy[:, None, :, 1]
+    dx, dy = dx[..., None], dy[..., None]
+    # on i's axes: i's own half-extent + j's on i's axis (proj[j, i]); on j's: i's on j's axis + j's own
+    on_i = own[:, :, None] + proj.swapaxes(1, 2) - np.abs(dx * ux[:, :, None] + dy * uy[:, :, None])
+    on_j = proj + own[:, None] - np.abs(dx * ux[:, None] + dy * uy[:, None])
+    return np.minimum(np.minimum(on_i[..., 0], on_i[..., 1]), np.minimum(on_j[..., 0], on_j[..., 1]))
 
 
 def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
