@@ -68,67 +68,82 @@ class StabilityPlan:
     Without sensor noise every sample is the observed tower itself and the engines are deterministic, so one
     rollout is the exact answer: the plan runs one, and the answer says ``deterministic`` (``ci`` is [p, p]).
 
-    Jobs are planned ``window`` at a time (the next one as each result comes
-    in), so drawing and settling the poses of a large query is spread over its
-    run instead of done all at once, and only the window's poses are held.
+    Jobs are planned lazily: ``first`` jobs at the start (so the first job leaves after one small sampling
+    call, however large the query), then as results come in, topped up to ``window`` jobs in flight, at most
+    ``refill`` jobs at a time, each batch of jobs drawn and settled in one vectorised call. So drawing and
+    settling a large query is spread over its run, overlapped with the workers' physics, and only the
+    window's poses are held.
     """
 
     kind = "stability"
     reports_blocks_fell = True  # per-block fall probabilities: certification settles stands only (coordinator/certify.py)
 
-    def __init__(self, request: StabilityRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, window: int = 64):
+    def __init__(self, request: StabilityRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, window: int = 64,
+                 first: int = 8, refill: int = 16):
         self.request = request
         self.backend = request.backend
         self.job_rollouts = max(1, int(job_rollouts))
         self.window = max(1, int(window))
+        self.first = max(1, min(int(first), self.window))
+        self.refill = max(1, int(refill))
         self.deterministic = request.sensor_noise.is_zero
         self.samples = 1 if self.deterministic else request.samples
         self._chunks = math.ceil(self.samples / self.job_rollouts)
         self._planned = 0  # chunks handed out so far, in order
         self._pending: set[int] = set()
+        self._done = 0  # rollouts whose outcomes are in
         n = request.tower.n_blocks
         self._fell = np.zeros(self.samples, dtype=bool)
         self._block_fell = np.zeros((self.samples, n), dtype=bool)
         self._sim_time = np.zeros(self.samples)
 
     def _next_jobs(self, count: int) -> list[RolloutJob]:
+        """The next ``count`` chunks as jobs, their samples drawn and settled in one call (sample k's state depends
+        on k only, so how chunks are grouped into calls changes nothing)."""
         req = self.request
         tower = req.tower
+        keys = range(self._planned, min(self._planned + max(0, count), self._chunks))
+        if not keys:
+            return []
+        lo = keys[0] * self.job_rollouts
+        hi = min((keys[-1] + 1) * self.job_rollouts, self.samples)
+        poses = sample_true_states(tower.poses, tower.sizes, req.sensor_noise, req.seed, np.arange(lo, hi))
         jobs = []
-        while count > 0 and self._planned < self._chunks:
-            key = self._planned
-            lo = key * self.job_rollouts
-            idx = np.arange(lo, min(lo + self.job_rollouts, self.samples))
-            poses = sample_true_states(tower.poses, tower.sizes, req.sensor_noise, req.seed, idx)
-            jobs.append(RolloutJob(key, tower.scene, poses, req.settings, tag=idx))
+        for key in keys:
+            a = key * self.job_rollouts
+            b = min(a + self.job_rollouts, self.samples)
+            jobs.append(RolloutJob(key, tower.scene, poses[a - lo:b - lo], req.settings, tag=np.arange(a, b)))
             self._pending.add(key)
-            self._planned += 1
-            count -= 1
+        self._planned = keys[-1] + 1
         return jobs
 
     def start(self) -> Step:
-        return Step(jobs=self._next_jobs(self.window))
+        return Step(jobs=self._next_jobs(self.first))
+
+    def _refill_count(self) -> int:
+        """Jobs to plan now: none until a whole ``refill`` batch fits the window (or the rest of the query does,
+        or nothing is in flight), so sampling runs in batches, not a call per result."""
+        room = self.window - len(self._pending)
+        remaining = self._chunks - self._planned
+        batch = min(self.refill, self.window, remaining)
+        return min(room, batch) if room >= batch or not self._pending else 0
 
     def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
         if job.key not in self._pending:
             return Step()  # a duplicate; counted once already
         self._pending.discard(job.key)
         idx = job.tag
+        self._done += len(idx)
         self._fell[idx] = outcomes.fell
         self._block_fell[idx] = outcomes.block_fell
         self._sim_time[idx] = outcomes.sim_time_s
         if self._pending or self._planned < self._chunks:
-            return Step(jobs=self._next_jobs(1))
+            return Step(jobs=self._next_jobs(self._refill_count()))
         return Step(answer=self.answer())
 
     def progress(self) -> tuple[int, int]:
         """Rollouts done and planned so far."""
-        return self.samples - self._pending_rollouts(), self.samples
-
-    def _pending_rollouts(self) -> int:
-        unplanned = range(self._planned, self._chunks)
-        return sum(min(self.job_rollouts, self.samples - k * self.job_rollouts)
-                   for k in (*self._pending, *unplanned))
+        return self._done, self.samples
 
     def answer(self) -> dict[str, Any]:
         req = self.request

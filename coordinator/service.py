@@ -634,7 +634,8 @@ class CoordinatorService:
         try:
             self.session.get(
                 protocol.worker_jobs_key(ins.worker_id),
-                self._zenoh.handlers.Callback(on_reply, on_final),
+                # run on Zenoh's own thread: the default (indirect) starts a Python thread per get, that is per job
+                self._zenoh.handlers.Callback(on_reply, on_final, indirect=False),
                 payload=payload,
                 consolidation=self._zenoh.ConsolidationMode.NONE,
                 target=self._zenoh.QueryTarget.ALL,

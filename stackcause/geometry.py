@@ -153,15 +153,17 @@ def settle_heights(sizes: np.ndarray, poses: np.ndarray, beside: np.ndarray | No
     hz = half_height(sizes[None], q)  # (N, n)
     axes = footprint_axes(sizes[None], q)  # (N, n, 2, 2)
     xy = poses[..., :2]
-    top = np.zeros(poses.shape[:2])
-    # Every pair's overlap in one call: (N, n, n), row i (the upper-listed block) against column j. A block
-    # moved sideways (side-by-side pairs) gets its row and column recomputed after it moves.
-    carries = _overlaps(xy, axes)
-    if beside is not None:
-        carries &= ~beside[None]
+    N = poses.shape[0]
+    top = np.zeros((N, n))
+    below_max = np.zeros(N)  # the highest top among blocks 0..i-2 (the table: 0)
+    # Block i usually rests on block i-1 (a column): where i-1 carries it and no block listed before i-1 is
+    # higher, nothing else can carry it higher, so only the other samples check every block below (bit for bit
+    # the pair-by-pair maximum: the values skipped are never above it). All i-1 pairs in one call.
+    carried_by_previous = footprint_overlap_depth(xy[:, 1:], axes[:, 1:], xy[:, :-1], axes[:, :-1]) > OVERLAP_EPS_M
+    pushed = np.zeros(n, dtype=bool)
     for i in range(n):
-        if beside is not None and beside[i, :i].any():
-            moved_any = False
+        moved_any = False
+        if beside is not None:
             for _ in range(4):  # a few passes for chains of neighbours
                 moved = False
                 for j in np.flatnonzero(beside[i, :i]):
@@ -172,48 +174,29 @@ def settle_heights(sizes: np.ndarray, poses: np.ndarray, beside: np.ndarray | No
                         moved = moved_any = True
                 if not moved:
                     break
-            if moved_any:  # block i's overlaps changed: with the blocks below it and with those above
-                below = footprint_overlap_depth(xy[:, i, None], axes[:, i, None], xy[:, :i], axes[:, :i])
-                carries[:, i, :i] = (below > OVERLAP_EPS_M) & ~beside[None, i, :i]
-                above = footprint_overlap_depth(xy[:, i + 1:], axes[:, i + 1:], xy[:, i, None], axes[:, i, None])
-                carries[:, i + 1:, i] = (above > OVERLAP_EPS_M) & ~beside[None, i + 1:, i]
+        pushed[i] = moved_any
+        base = np.zeros(N)
+        if i >= 2:
+            below_max = np.maximum(below_max, top[:, i - 2])
         if i:
-            base = np.max(np.where(carries[:, i, :i], top[:, :i], 0.0), axis=1)
-        else:
-            base = np.zeros(poses.shape[0])
+            if beside is not None and beside[i, i - 1]:
+                simple = np.zeros(N, dtype=bool)
+            else:
+                if pushed[i] or pushed[i - 1]:  # precomputed before one of them was moved sideways
+                    carried_by_previous[:, i - 1] = footprint_overlap_depth(
+                        xy[:, i], axes[:, i], xy[:, i - 1], axes[:, i - 1]) > OVERLAP_EPS_M
+                simple = carried_by_previous[:, i - 1] & (top[:, i - 1] >= below_max)
+                base[simple] = top[simple, i - 1]
+            rest = np.flatnonzero(~simple)
+            if rest.size:
+                depth = footprint_overlap_depth(xy[rest, i, None], axes[rest, i, None], xy[rest, :i], axes[rest, :i])
+                carries = depth > OVERLAP_EPS_M
+                if beside is not None:
+                    carries &= ~beside[None, i, :i]
+                base[rest] = np.max(np.where(carries, top[rest, :i], 0.0), axis=1)
         poses[:, i, 2] = base + hz[:, i]
         top[:, i] = base + 2 * hz[:, i]
     return poses[0] if single else poses
-
-
-def _overlaps(xy: np.ndarray, axes: np.ndarray) -> np.ndarray:
-    """``(N, n, n)`` bool: footprint i overlaps footprint j by more than :data:`OVERLAP_EPS_M` (every pair at once)."""
-    return pairwise_overlap_depth(xy, axes) > OVERLAP_EPS_M
-
-
-def pairwise_overlap_depth(xy: np.ndarray, axes: np.ndarray) -> np.ndarray:
-    """``(N, n, n)``: :func:`footprint_overlap_depth` of footprint i (row) against footprint j (column) for every pair
-    of the ``n`` footprints ``xy`` ``(N, n, 2)``, ``axes`` ``(N, n, 2, 2)`` at once, bit for bit the same values.
-
-    Each block's unit axes and every block's projected half-extent on them are computed once per block pair
-    rather than once per pair and axis, which is what keeps settling a tall tower cheap."""
-    ax, ay = axes[..., 0], axes[..., 1]  # (N, n, 2 axes)
-    norm = np.sqrt(ax * ax + ay * ay)
-    safe = np.where(norm > 0, norm, 1.0)
-    ux, uy = ax / safe, ay / safe  # (N, n, 2): unit axis k of block c
-    # proj[b, c, k]: half-extent of footprint b projected on unit axis k of footprint c
-    a0x, a0y = ax[:, :, None, 0, None], ay[:, :, None, 0, None]
-    a1x, a1y = ax[:, :, None, 1, None], ay[:, :, None, 1, None]
-    vx, vy = ux[:, None], uy[:, None]
-    proj = np.abs(a0x * vx + a0y * vy) + np.abs(a1x * vx + a1y * vy)  # (N, n(b), n(c), 2)
-    own = np.diagonal(proj, axis1=1, axis2=2).swapaxes(-1, -2)  # (N, n, 2): b on its own axes
-    dx = xy[:, :, None, 0] - xy[:, None, :, 0]  # (N, n(i), n(j)): centre i minus centre j
-    dy = xy[:, :, None, 1] - xy[:, None, :, 1]
-    dx, dy = dx[..., None], dy[..., None]
-    # on i's axes: i's own half-extent + j's on i's axis (proj[j, i]); on j's: i's on j's axis + j's own
-    on_i = own[:, :, None] + proj.swapaxes(1, 2) - np.abs(dx * ux[:, :, None] + dy * uy[:, :, None])
-    on_j = proj + own[:, None] - np.abs(dx * ux[:, None] + dy * uy[:, None])
-    return np.minimum(np.minimum(on_i[..., 0], on_i[..., 1]), np.minimum(on_j[..., 0], on_j[..., 1]))
 
 
 def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,

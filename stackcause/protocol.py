@@ -17,6 +17,7 @@ Key expressions are defined here too, so every role agrees on them.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -221,13 +222,25 @@ def encode_job(job_id: str, backend: str, scene: Scene, poses: np.ndarray, setti
             "v": API_VERSION,
             "job": job_id,
             "backend": backend,
-            "scene": [[b.name, *b.size_m, b.mass_kg, b.friction] for b in scene.bodies],
+            "scene": _scene_wire(scene),
             "rollouts": int(poses.shape[0]),
             "poses": poses.tobytes(),
-            "settings": settings.to_dict(),
+            "settings": _settings_wire(settings),
         },
         use_bin_type=True,
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _scene_wire(scene: Scene) -> list[list[Any]]:
+    """A scene as sent in a job (cached: a query sends the same scene in every job; never mutated)."""
+    return [[b.name, *b.size_m, b.mass_kg, b.friction] for b in scene.bodies]
+
+
+@functools.lru_cache(maxsize=64)
+def _settings_wire(settings: SimSettings) -> dict[str, Any]:
+    """Settings as sent in a job (cached: ``dataclasses.asdict`` per job was most of a job's encoding)."""
+    return settings.to_dict()
 
 
 def decode_job(payload: bytes) -> JobMessage:

@@ -65,7 +65,18 @@ def side_by_side():
     return parse_tower({"blocks": blocks})
 
 
-@pytest.mark.parametrize("tower", [column(2), column(5), column(20), side_by_side()], ids=["2", "5", "20", "levels"])
+def listed_out_of_height_order():
+    """A column, then a block on the table beside it, then one on the column's top: the last block's support is
+    not the block listed just before it (the case the column shortcut must hand to the full check)."""
+    blocks = [{"name": f"c{k}", "size": [0.05, 0.05, 0.05], "mass": 0.1, "position": [0.0, 0.0, 0.025 + 0.05 * k]}
+              for k in range(4)]
+    blocks.append({"name": "aside", "size": [0.05, 0.05, 0.05], "mass": 0.1, "position": [0.2, 0.0, 0.025]})
+    blocks.append({"name": "cap", "size": [0.05, 0.05, 0.05], "mass": 0.1, "position": [0.003, 0.0, 0.225]})
+    return parse_tower({"blocks": blocks})
+
+
+@pytest.mark.parametrize("tower", [column(2), column(5), column(20), side_by_side(), listed_out_of_height_order()],
+                         ids=["2", "5", "20", "levels", "out-of-order"])
 @pytest.mark.parametrize("sigma", [0.0, 0.003, 0.02])
 def test_settle_heights_is_bit_identical_to_the_pair_loop(tower, sigma):
     noise = SensorNoise.isotropic(sigma, 0.05 if sigma else 0.0)
@@ -79,6 +90,8 @@ def test_settle_heights_is_bit_identical_to_the_pair_loop(tower, sigma):
         old = reference_settle(tower.sizes, poses, b)
         np.testing.assert_array_equal(new, old)
         assert new.tobytes() == old.tobytes()
+    if tower.n_blocks == 6 and not sigma:  # the cap lands on the column, not on the block listed before it
+        assert new[0, 5, 2] == pytest.approx(0.225)
     single = geometry.settle_heights(tower.sizes, poses[3], beside if beside.any() else None)
     assert single.tobytes() == reference_settle(tower.sizes, poses[3], beside if beside.any() else None).tobytes()
 
@@ -95,19 +108,3 @@ def test_pushed_blocks_carry_the_blocks_above_them_where_they_now_are():
     assert new.tobytes() == reference_settle(tower.sizes, poses, beside).tobytes()
     assert not np.array_equal(new[..., :2], poses[..., :2])  # some blocks were pushed
 
-
-def test_pairwise_overlap_depth_equals_the_pair_function_bit_for_bit():
-    rng = np.random.default_rng(5)
-    n, N = 7, 200
-    sizes = rng.uniform(0.02, 0.08, (n, 3))
-    q = rng.normal(size=(N, n, 4))
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    q[:5] = [0, 0, 0, 1]  # flat ones too
-    xy = rng.normal(0, 0.04, (N, n, 2))
-    axes = geometry.footprint_axes(sizes[None], q)
-    axes[0, 2, 1] = 0.0  # a degenerate axis (zero length)
-    depth = geometry.pairwise_overlap_depth(xy, axes)
-    for i in range(n):
-        for j in range(n):
-            ref = geometry.footprint_overlap_depth(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
-            assert depth[:, i, j].tobytes() == ref.tobytes(), (i, j)
