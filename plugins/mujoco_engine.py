@@ -70,7 +70,7 @@ import numpy as np
 
 from stackcause.conditioning import lay_flat
 from stackcause.errors import InvalidInput, SimulationFailed
-from stackcause.geometry import OVERLAP_EPS_M, footprint_axes, footprint_overlap_depth, half_height
+from stackcause.geometry import OVERLAP_EPS_M, footprint_axes, half_height, pairwise_overlap_depth
 from stackcause.physics import POSE_WIDTH, PhysicsBackend, RolloutOutcomes, Scene, SimSettings
 
 try:  # MuJoCo >= 4.0; older releases can only use the loop driver
@@ -381,14 +381,13 @@ def snap_to_contact(scene: Scene, poses: np.ndarray, tilt_deg: float, gap_m: flo
     hz_seen = half_height(sizes[None], poses[..., 3:7])
     axes = footprint_axes(sizes[None], out[..., 3:7])
     top = np.zeros(hz.shape)  # after snapping
+    overlap = pairwise_overlap_depth(out[..., :2], axes) > OVERLAP_EPS_M  # every pair in one call
     for i in range(scene.n_blocks):
         # near-contacts are judged in the poses as given, so small offsets do not add up along a column
         bottom = poses[:, i, 2] - hz_seen[:, i]
         base = np.where(np.abs(bottom) <= gap_m, 0.0, -np.inf)
         for j in range(i):
-            touching = (np.abs(poses[:, j, 2] + hz_seen[:, j] - bottom) <= gap_m) & (
-                footprint_overlap_depth(out[:, i, :2], axes[:, i], out[:, j, :2], axes[:, j]) > OVERLAP_EPS_M
-            )
+            touching = (np.abs(poses[:, j, 2] + hz_seen[:, j] - bottom) <= gap_m) & overlap[:, i, j]
             base = np.where(touching, np.maximum(base, top[:, j]), base)
         near = np.isfinite(base)
         out[:, i, 2] = np.where(near, base + hz[:, i], out[:, i, 2])

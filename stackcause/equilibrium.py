@@ -468,11 +468,12 @@ def tree_margins_batch(sizes: np.ndarray, masses: np.ndarray, poses: np.ndarray,
     # on[r, i, j]: block i rests on block j; table[r, i]: on the table
     on = np.zeros((r, n, n), dtype=bool)
     side = np.zeros(r, dtype=bool)
+    overlap = geometry.pairwise_overlap_depth(xy, axes)  # (R, n, n), every pair in one call
     for i in range(n):
         for j in range(n):
             if i == j:
                 continue
-            depth = geometry.footprint_overlap_depth(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
+            depth = overlap[:, i, j]
             on[:, i, j] = (np.abs(bottom[:, i] - top[:, j]) <= gap_m) & (depth > geometry.OVERLAP_EPS_M)
             if j > i:
                 shared = np.minimum(top[:, i], top[:, j]) - np.maximum(bottom[:, i], bottom[:, j])

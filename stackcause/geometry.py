@@ -199,6 +199,31 @@ def settle_heights(sizes: np.ndarray, poses: np.ndarray, beside: np.ndarray | No
     return poses[0] if single else poses
 
 
+def pairwise_overlap_depth(xy: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """``(N, n, n)``: :func:`footprint_overlap_depth` of footprint i (row) against footprint j (column) for every pair
+    of the ``n`` footprints ``xy`` ``(N, n, 2)``, ``axes`` ``(N, n, 2, 2)`` at once, bit for bit the same values.
+
+    Each block's unit axes and every block's projected half-extent on them are computed once per block pair
+    rather than once per pair and axis (the oracle's support graph and the engine's snapping check every pair)."""
+    ax, ay = axes[..., 0], axes[..., 1]  # (N, n, 2 axes)
+    norm = np.sqrt(ax * ax + ay * ay)
+    safe = np.where(norm > 0, norm, 1.0)
+    ux, uy = ax / safe, ay / safe  # (N, n, 2): unit axis k of block c
+    # proj[b, c, k]: half-extent of footprint b projected on unit axis k of footprint c
+    a0x, a0y = ax[:, :, None, 0, None], ay[:, :, None, 0, None]
+    a1x, a1y = ax[:, :, None, 1, None], ay[:, :, None, 1, None]
+    vx, vy = ux[:, None], uy[:, None]
+    proj = np.abs(a0x * vx + a0y * vy) + np.abs(a1x * vx + a1y * vy)  # (N, n(b), n(c), 2)
+    own = np.diagonal(proj, axis1=1, axis2=2).swapaxes(-1, -2)  # (N, n, 2): b on its own axes
+    dx = xy[:, :, None, 0] - xy[:, None, :, 0]  # (N, n(i), n(j)): centre i minus centre j
+    dy = xy[:, :, None, 1] - xy[:, None, :, 1]
+    dx, dy = dx[..., None], dy[..., None]
+    # on i's axes: i's own half-extent + j's on i's axis (proj[j, i]); on j's: i's on j's axis + j's own
+    on_i = own[:, :, None] + proj.swapaxes(1, 2) - np.abs(dx * ux[:, :, None] + dy * uy[:, :, None])
+    on_j = proj + own[:, None] - np.abs(dx * ux[:, None] + dy * uy[:, None])
+    return np.minimum(np.minimum(on_i[..., 0], on_i[..., 1]), np.minimum(on_j[..., 0], on_j[..., 1]))
+
+
 def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
                with_direction: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Shallowest separating-axis overlap of footprints 1 and 2 (batched, like

@@ -108,3 +108,20 @@ def test_pushed_blocks_carry_the_blocks_above_them_where_they_now_are():
     assert new.tobytes() == reference_settle(tower.sizes, poses, beside).tobytes()
     assert not np.array_equal(new[..., :2], poses[..., :2])  # some blocks were pushed
 
+
+
+def test_pairwise_overlap_depth_equals_the_pair_function_bit_for_bit():
+    rng = np.random.default_rng(5)
+    n, N = 7, 200
+    sizes = rng.uniform(0.02, 0.08, (n, 3))
+    q = rng.normal(size=(N, n, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q[:5] = [0, 0, 0, 1]  # flat ones too
+    xy = rng.normal(0, 0.04, (N, n, 2))
+    axes = geometry.footprint_axes(sizes[None], q)
+    axes[0, 2, 1] = 0.0  # a degenerate axis (zero length)
+    depth = geometry.pairwise_overlap_depth(xy, axes)
+    for i in range(n):
+        for j in range(n):
+            ref = geometry.footprint_overlap_depth(xy[:, i], axes[:, i], xy[:, j], axes[:, j])
+            assert depth[:, i, j].tobytes() == ref.tobytes(), (i, j)
