@@ -21,6 +21,7 @@ it ends the wait at once with the last lines of its own stderr.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -62,9 +63,12 @@ class EmbeddedFarm:
         worker_args: Sequence[str] = (),
         quiet: bool = True,
         loopback_tcp: bool = False,
+        directory: str | None = None,
     ):
         """``loopback_tcp``: listen on a free ``tcp/127.0.0.1`` port instead of the private unix socket, for tools
-        that speak TCP only (every local user can then reach the farm)."""
+        that speak TCP only (every local user can then reach the farm). ``directory``: put the socket in this
+        directory (made 0700; kept when the farm ends, its socket removed) instead of a fresh one (the warm farm,
+        coordinator/warm.py)."""
         self.n_workers = default_worker_count() if workers is None else workers
         self.backend = backend
         self.config = config or CoordinatorConfig(dispatch=DispatchConfig(verify_fraction=0.0))
@@ -73,6 +77,7 @@ class EmbeddedFarm:
         self.quiet = quiet
         self.loopback_tcp = loopback_tcp
         self.directory: str | None = None
+        self._given_directory = directory
         self.endpoint = ""  # set on entering: a unix socket in a fresh private directory
         self.session: Any = None
         self.service: CoordinatorService | None = None
@@ -87,7 +92,7 @@ class EmbeddedFarm:
         require_backend(self.backend)  # unknown name or missing engine: say so now, not after a timeout
         try:
             if os.name == "posix" and not self.loopback_tcp:
-                self.directory = tempfile.mkdtemp(prefix="stackcause-farm-")
+                self.directory = self._given_directory or tempfile.mkdtemp(prefix="stackcause-farm-")
                 self.endpoint = private_unix_endpoint(self.directory)
             else:  # asked for, or no unix sockets
                 self.endpoint = free_tcp_endpoint()
@@ -160,5 +165,9 @@ class EmbeddedFarm:
             self.session.close()
             self.session = None
         if self.directory is not None:
-            shutil.rmtree(self.directory, ignore_errors=True)
+            if self._given_directory is None:
+                shutil.rmtree(self.directory, ignore_errors=True)
+            else:
+                with contextlib.suppress(OSError):
+                    os.unlink(os.path.join(self.directory, "farm.sock"))
             self.directory = None

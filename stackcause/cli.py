@@ -351,6 +351,9 @@ def _farm_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
                    help="zenoh JSON5 config for the client (TLS, credentials)")
     p.add_argument("--workers", type=int, default=None, help="embedded farm: worker processes (default: one per core)")
+    p.add_argument("--cold", action="store_true",
+                   help="start a farm for this command only (default: reuse this user's warm local farm, started on "
+                        "first use and ending itself after 120 s unused; STACKCAUSE_WARM_FARM=0 turns it off)")
     p.add_argument("--timeout", type=float, default=defaults.TIMEOUT_S, metavar="SECONDS",
                    help=f"how long to wait for an answer before cancelling the query (default {defaults.TIMEOUT_S:g})")
 
@@ -364,9 +367,14 @@ def _client(args: argparse.Namespace) -> Iterator[Any]:
         with Client(args.connect, config_file=args.zenoh_config, timeout_s=args.timeout) as client:
             yield client
         return
+    from stackcause.coordinator import warm
     from stackcause.coordinator.embedded import EmbeddedFarm
 
     backend = args.backend or defaults.BACKEND
+    if warm.enabled() and not getattr(args, "cold", False):  # this user's warm farm (coordinator/warm.py)
+        with warm.warm_client(backend, args.workers, timeout_s=args.timeout) as client:
+            yield client
+        return
     with EmbeddedFarm(workers=args.workers, backend=backend) as farm:
         with Client(farm.endpoint, timeout_s=args.timeout) as client:
             yield client
