@@ -80,6 +80,8 @@ from .stopping import clopper_pearson, judge, looks_for
 DEFAULT_GRID = defaults.GRID
 DEFAULT_THRESHOLD = defaults.THRESHOLD
 DEFAULT_SAMPLES_PER_CANDIDATE = defaults.SAMPLES_PER_CANDIDATE
+WAVE_JOBS = 4  # a wave goes out as at least this many jobs (2 workers x 2 credits on the embedded farm) ...
+MIN_JOB_ROLLOUTS = 6  # ... of at least this many rollouts each (smaller batches cost more per rollout)
 DEFAULT_ALPHA = 0.01  # per look; 0.05 let a near-threshold column flip (docs/placement.md)
 MAX_YAWS = 16
 STRATEGIES = ("centroid", "argmax")
@@ -443,10 +445,15 @@ class PlacementPlan:
             k = j
 
     def _pack(self, segments: list[tuple[int, int, int]]) -> list[RolloutJob]:
-        """Segments (of one or several candidates) into jobs of at most ``job_rollouts``."""
+        """Segments (of one or several candidates) into jobs of at most ``job_rollouts``, and a wave into at least
+        ``WAVE_JOBS`` jobs of about equal size while each keeps ``MIN_JOB_ROLLOUTS`` (a wave in one job would leave
+        every other worker idle until it is in). How a wave is split never changes what is decided."""
         jobs: list[RolloutJob] = []
         current: list[tuple[int, int, int]] = []
         size = 0
+        total = sum(hi - lo for _, lo, hi in segments)
+        count = max(math.ceil(total / self.job_rollouts), min(WAVE_JOBS, total // MIN_JOB_ROLLOUTS), 1)
+        limit = max(1, math.ceil(total / count))
 
         def flush() -> None:
             nonlocal current, size
@@ -462,11 +469,11 @@ class PlacementPlan:
 
         for c, lo, hi in segments:
             while lo < hi:
-                take = min(hi - lo, self.job_rollouts - size)
+                take = min(hi - lo, limit - size)
                 current.append((c, lo, lo + take))
                 size += take
                 lo += take
-                if size >= self.job_rollouts:
+                if size >= limit:
                     flush()
         flush()
         return jobs
