@@ -1,6 +1,14 @@
 """Placement: adaptive versus exhaustive sampling, rollouts and wall time, same run.
 
     python -m bench.bench_placement [--quick] [--no-farm] [--cap N] [--grid N]
+    python -m bench.bench_placement --cli [--repeats 3]      # the CLI against its physics floor
+
+``--cli``: ``stackcause place`` as a whole process (examples/tower5.json and a 5-cube staircase 4 mm inside its
+limit; 11 x 11, cap 100, sensor 2 mm, actuation 3 mm, the default certification and conditioning), run cold
+(``--cold``: the command starts and ends its own farm), first-use (no warm farm yet: the command starts it)
+and warm (the farm found running), interleaved with the physics floor of the rollouts the query simulated:
+the same plan run in-process records the jobs it sends (the same seed gives the same jobs), and those jobs
+alone on the backend, over two cores, are the floor.
 
 For 2, 3, 5 and 10-block towers (5 cm cubes, the top ones slightly offset, the
 next block a 5 cm cube), an N x N grid (default 11) with a per-candidate cap
@@ -74,6 +82,107 @@ def simulated(plan, backend):
     return answer, count["n"]
 
 
+STAIRCASE_MARGIN_M = 0.004
+
+
+def staircase(n: int = 5, margin_m: float = STAIRCASE_MARGIN_M, width_m: float = CUBE) -> dict:
+    """n cubes, each shifted the same way, the bottom interface ``margin_m`` inside its static limit."""
+    step = (width_m - 2 * margin_m) / n
+    return {"blocks": [{"name": f"b{k}", "size": [width_m] * 3, "mass": 0.1,
+                        "position": [step * k, 0.0, width_m / 2 + width_m * k]} for k in range(n)]}
+
+
+def cli_floor(tower_file: str, block_file: str, backend) -> tuple[float, int, dict]:
+    """The physics floor of what ``stackcause place`` simulates: the same plan in-process, its sent jobs recorded,
+    then those jobs alone on the backend (one core), divided by two (the farm's two cores)."""
+    import json as _json
+
+    from stackcause.coordinator.queries import PLANNERS
+
+    req = {"tower": _json.load(open(tower_file)), "block": _json.load(open(block_file)),
+           "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
+           "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
+    jobs = []
+    real = backend.simulate
+
+    def recording(scene, poses, settings):
+        jobs.append((scene, poses, settings))
+        return real(scene, poses, settings)
+
+    backend.simulate = recording
+    try:
+        answer = run_plan(PLANNERS["placement"](req, Limits(), 25), backend)
+    finally:
+        backend.simulate = real
+    t0 = time.perf_counter()
+    for scene, poses, settings in jobs:
+        backend.simulate(scene, poses, settings)
+    return (time.perf_counter() - t0) / 2, sum(len(p) for _, p, _ in jobs), answer
+
+
+def cli_bench(repeats: int) -> list[dict]:
+    import os
+    import statistics
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path as _Path
+
+    stair = _Path(tempfile.mkdtemp(prefix="sc-bench-")) / "staircase5.json"
+    stair.write_text(json.dumps(staircase()))
+    towers = {"tower5": "examples/tower5.json", "staircase5-4mm": str(stair)}
+    exe = str(_Path(sys.executable).parent / "stackcause")
+    runtime = tempfile.mkdtemp(prefix="sc-warm-")
+    env = {**os.environ, "XDG_RUNTIME_DIR": runtime, "STACKCAUSE_WARM_FARM": "1", "STACKCAUSE_WARM_IDLE_S": "2"}
+    rows = []
+
+    def place(tower_file, *extra):
+        t0 = time.perf_counter()
+        proc = subprocess.run([exe, "place", tower_file, "--block", "examples/block.json", "--sensor-sigma", "0.002",
+                               "--actuation-sigma", "0.003", "--workers", "2", "--json", *extra],
+                              env=env, capture_output=True, text=True, timeout=300)
+        wall = time.perf_counter() - t0
+        if proc.returncode:
+            raise RuntimeError(proc.stderr)
+        return wall, json.loads(proc.stdout)
+
+    def wait_farm_gone():
+        deadline = time.time() + 30
+        while time.time() < deadline and list(_Path(runtime).glob("stackcause/*.ready")):
+            time.sleep(0.2)
+
+    print("stackcause place, 11 x 11, cap 100, sensor 2 mm, actuation 3 mm, 2 workers; wall of the whole command "
+          "against the physics floor of the rollouts it simulated (2 cores)", flush=True)
+    with create_backend("mujoco") as backend:
+        for name, tower_file in towers.items():
+            cold, first, warm, floors = [], [], [], []
+            for _ in range(repeats):
+                floor, simulated, ref = cli_floor(tower_file, "examples/block.json", backend)
+                floors.append(floor)
+                w, a = place(tower_file, "--cold")
+                cold.append(w)
+                wait_farm_gone()
+                w, b = place(tower_file)  # no warm farm yet: this command starts it
+                first.append(w)
+                w, c = place(tower_file)  # found running
+                warm.append(w)
+                for ans in (a, b, c):
+                    assert ans["chosen"] == ref["chosen"] and ans["cleared"] == ref["cleared"], "CLI and in-process disagree"
+                    assert ans.get("rollouts_simulated") == ref.get("rollouts_simulated")
+            med = statistics.median
+            row = {"tower": name, "simulated": simulated, "floor_s": med(floors), "cold_s": med(cold),
+                   "first_use_s": med(first), "warm_s": med(warm),
+                   "cold_over_floor": med(c / f for c, f in zip(cold, floors)),
+                   "first_use_over_floor": med(c / f for c, f in zip(first, floors)),
+                   "warm_over_floor": med(c / f for c, f in zip(warm, floors)), "repeats": repeats}
+            rows.append(row)
+            print(f"  {name}: {simulated} rollouts simulated; floor {row['floor_s']:.2f} s; cold {row['cold_s']:.2f} s "
+                  f"({row['cold_over_floor']:.1f}x); first use {row['first_use_s']:.2f} s ({row['first_use_over_floor']:.1f}x); "
+                  f"warm {row['warm_s']:.2f} s ({row['warm_over_floor']:.1f}x)", flush=True)
+    wait_farm_gone()
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.bench_placement")
     ap.add_argument("--quick", action="store_true", help="7 x 7 grid, cap 40, 2 and 5 blocks only")
@@ -84,7 +193,15 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=str, default=None, metavar="FILE", help="also write the figures as JSON")
     ap.add_argument("--impute", nargs="+", default=["convex"], choices=["convex", "none"],
                     help="adaptive modes to run against the exhaustive grid")
+    ap.add_argument("--cli", action="store_true", help="only the CLI against its physics floor")
+    ap.add_argument("--repeats", type=int, default=3, help="with --cli: interleaved rounds (medians quoted)")
     args = ap.parse_args(argv)
+    if args.cli:
+        rows = cli_bench(args.repeats)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(rows, f, indent=1)
+        return 0
     grid, cap = (7, 40) if args.quick else (args.grid, args.cap)
     sizes = args.blocks or ([2, 5] if args.quick else [2, 3, 5, 10])
     rows = []
