@@ -16,9 +16,9 @@ two plain processes; again; ... ``--repeats`` rounds, medians quoted):
   off, dispatch, encoding, decoding) per rollout, against the in-process physics CPU per rollout, and the
   workers' CPU per rollout (from /proc), so the second core's use by a 1-worker farm is shown, not hidden.
 
-Then the latency of 200-sample stability queries on the 5-block tower through the 2-worker farm (the
-default: certification on), median and p95, against the physics floor of the rollouts each query simulated
-(their in-process time over two cores, measured interleaved with the queries).
+Then the latency of 200-sample stability queries on the 5-block tower through the 2-worker farm, median and
+p95, against the physics floor of the rollouts each query simulated (their in-process time over two cores,
+measured right after each query): physics only, then with certification on (the CLI's default).
 """
 
 from __future__ import annotations
@@ -130,8 +130,9 @@ def farm_query(farm: EmbeddedFarm, client: Client, req: dict) -> tuple[float, fl
     return wall, cpu, process_cpu(pids) - wcpu0, answer
 
 
-def throughput(n_blocks: int, samples: int, repeats: int, backend_name: str, farms, plain: PlainPair | None) -> dict:
-    req = request(n_blocks, samples)
+def throughput(n_blocks: int, samples: int, repeats: int, backend_name: str, farms, plain: PlainPair | None,
+               seed: int = 11) -> dict:
+    req = request(n_blocks, samples, seed=seed)
     jobs = plan_jobs(req)
     rollouts = sum(j.rollouts for j in jobs)
     rows: dict[str, list] = {"in_process": [], "in_process_cpu": [], "plain_pair": [], "farm1": [], "farm2": [],
@@ -180,27 +181,36 @@ def throughput(n_blocks: int, samples: int, repeats: int, backend_name: str, far
     return out
 
 
-def latency(n_queries: int, backend_name: str, farm_client) -> dict:
-    """200-sample queries (certification on, as the CLI sends them) against the physics floor of what each simulated."""
+def latency(n_queries: int, backend_name: str, farm_client, seed: int = 11) -> dict:
+    """200-sample queries against the physics floor of what each simulated (its jobs on the backend alone, over two
+    cores, measured right after it): physics only, so the floor is every rollout; then the same queries with
+    certification on (the CLI's default), whose answers come with fewer rollouts simulated."""
     farm, client = farm_client
-    walls, floors = [], []
+    out: dict = {}
     with create_backend(backend_name) as be:
-        be.simulate(*(lambda j: (j.scene, j.poses, j.settings))(plan_jobs(request(5, 25))[0]))
-        for k in range(n_queries):
-            req = request(5, 200, seed=100 + k, physics_only=False)
-            jobs = plan_jobs(req)
-            t0 = time.perf_counter()
-            answer = client.query("stability", req)
-            walls.append(time.perf_counter() - t0)
-            assert answer["rollouts_simulated"] == sum(j.rollouts for j in jobs)
-            wall, _ = simulate_all(be, jobs)
-            floors.append(wall / 2)  # two cores
-    ratios = [w / f for w, f in zip(walls, floors)]
-    p95 = lambda xs: sorted(xs)[max(0, int(round(0.95 * len(xs))) - 1)]  # noqa: E731
-    return {"queries": n_queries, "median_s": statistics.median(walls), "p95_s": p95(walls),
-            "floor_median_s": statistics.median(floors), "floor_p95_s": p95(floors),
-            "p95_over_floor": p95(walls) / statistics.median(floors), "median_ratio": statistics.median(ratios),
-            "p95_ratio": p95(ratios)}
+        warm = plan_jobs(request(5, 25))[0]
+        be.simulate(warm.scene, warm.poses, warm.settings)
+        for label, physics_only in (("physics_only", True), ("certified", False)):
+            walls, floors = [], []
+            for k in range(n_queries):
+                req = request(5, 200, seed=1000 * seed + k, physics_only=physics_only)
+                jobs = plan_jobs(req)
+                t0 = time.perf_counter()
+                answer = client.query("stability", req)
+                walls.append(time.perf_counter() - t0)
+                assert answer.get("rollouts_simulated", answer["rollouts"]) == sum(j.rollouts for j in jobs)
+                wall, _ = simulate_all(be, jobs)
+                floors.append(wall / 2)  # two cores
+            p95 = lambda xs: sorted(xs)[max(0, int(round(0.95 * len(xs))) - 1)]  # noqa: E731
+            row = {"queries": n_queries, "median_s": statistics.median(walls), "p95_s": p95(walls),
+                   "floor_median_s": statistics.median(floors), "simulated_median": statistics.median(
+                       sum(j.rollouts for j in plan_jobs(request(5, 200, seed=1000 * seed + k, physics_only=physics_only)))
+                       for k in range(n_queries))}
+            if row["floor_median_s"] > 0.001:
+                row["p95_over_floor"] = row["p95_s"] / row["floor_median_s"]
+                row["median_over_floor"] = row["median_s"] / row["floor_median_s"]
+            out[label] = row
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -210,6 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--latency-queries", type=int, default=30)
     parser.add_argument("--backend", default="mujoco")
+    parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--no-plain", action="store_true", help="skip the two plain processes")
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
@@ -221,10 +232,10 @@ def main(argv: list[str] | None = None) -> dict:
     with EmbeddedFarm(workers=1, backend=args.backend) as farm1, Client(farm1.endpoint, timeout_s=900) as c1, \
             EmbeddedFarm(workers=2, backend=args.backend) as farm2, Client(farm2.endpoint, timeout_s=900) as c2:
         farms = {1: (farm1, c1), 2: (farm2, c2)}
-        print(f"farm vs in-process backend, {args.backend}, {args.samples} samples, physics only, "
+        print(f"farm vs in-process backend, {args.backend}, {args.samples} samples, seed {args.seed}, physics only, "
               f"interleaved, median of {args.repeats}; load {os.getloadavg()[0]:.1f}", flush=True)
         for n in args.blocks:
-            r = throughput(n, args.samples, args.repeats, args.backend, farms, plain)
+            r = throughput(n, args.samples, args.repeats, args.backend, farms, plain, seed=args.seed)
             results["towers"].append(r)
             print(f"  {n:>2} blocks, {r['rollouts']} rollouts in {r['jobs']} jobs: in-process {r['in_process_s']:.3f} s"
                   f" | farm 1 worker {r['farm_1_worker_s']:.3f} s = {r['farm_1_worker_efficiency']:.2f}x"
@@ -236,12 +247,15 @@ def main(argv: list[str] | None = None) -> dict:
                   f"(2 workers) = {100 * r['coordinator_share_of_physics']:.1f}% of physics; workers "
                   f"{r['worker_ms_per_rollout_1w']:.3f} / {r['worker_ms_per_rollout_2w']:.3f} ms", flush=True)
         if args.latency_queries:
-            lat = latency(args.latency_queries, args.backend, farms[2])
+            lat = latency(args.latency_queries, args.backend, farms[2], seed=args.seed)
             results["latency_200"] = lat
-            print(f"  200-sample queries, 5 blocks, 2 workers, certification on ({lat['queries']} queries): median "
-                  f"{1000 * lat['median_s']:.0f} ms, p95 {1000 * lat['p95_s']:.0f} ms; physics floor (their simulated "
-                  f"rollouts over 2 cores) median {1000 * lat['floor_median_s']:.0f} ms; per query wall/floor median "
-                  f"{lat['median_ratio']:.2f}, p95 {lat['p95_ratio']:.2f}", flush=True)
+            for label, row in lat.items():
+                ratio = (f"; p95 / floor {row['p95_over_floor']:.2f}, median / floor {row['median_over_floor']:.2f}"
+                         if "p95_over_floor" in row else "")
+                print(f"  200-sample queries, 5 blocks, 2 workers, {label} ({row['queries']} queries, "
+                      f"{row['simulated_median']:.0f} rollouts simulated): median {1000 * row['median_s']:.0f} ms, "
+                      f"p95 {1000 * row['p95_s']:.0f} ms; physics floor {1000 * row['floor_median_s']:.0f} ms{ratio}",
+                      flush=True)
     if args.out:
         args.out.write_text(json.dumps(results, indent=1))
     return results

@@ -92,7 +92,7 @@ def staircase(n: int = 5, margin_m: float = STAIRCASE_MARGIN_M, width_m: float =
                         "position": [step * k, 0.0, width_m / 2 + width_m * k]} for k in range(n)]}
 
 
-def cli_floor(tower_file: str, block_file: str, backend) -> tuple[float, int, dict]:
+def cli_floor(tower_file: str, block_file: str, backend, seed: int = 0) -> tuple[float, int, dict]:
     """The physics floor of what ``stackcause place`` simulates: the same plan in-process, its sent jobs recorded,
     then those jobs alone on the backend (one core), divided by two (the farm's two cores)."""
     import json as _json
@@ -101,7 +101,7 @@ def cli_floor(tower_file: str, block_file: str, backend) -> tuple[float, int, di
 
     req = {"tower": _json.load(open(tower_file)), "block": _json.load(open(block_file)),
            "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
-           "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}
+           "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}, "seed": seed}
     jobs = []
     real = backend.simulate
 
@@ -120,7 +120,7 @@ def cli_floor(tower_file: str, block_file: str, backend) -> tuple[float, int, di
     return (time.perf_counter() - t0) / 2, sum(len(p) for _, p, _ in jobs), answer
 
 
-def cli_bench(repeats: int) -> list[dict]:
+def cli_bench(repeats: int, seed: int = 0) -> list[dict]:
     import os
     import statistics
     import subprocess
@@ -139,7 +139,7 @@ def cli_bench(repeats: int) -> list[dict]:
     def place(tower_file, *extra):
         t0 = time.perf_counter()
         proc = subprocess.run([exe, "place", tower_file, "--block", "examples/block.json", "--sensor-sigma", "0.002",
-                               "--actuation-sigma", "0.003", "--workers", "2", "--json", *extra],
+                               "--actuation-sigma", "0.003", "--workers", "2", "--seed", str(seed), "--json", *extra],
                               env=env, capture_output=True, text=True, timeout=300)
         wall = time.perf_counter() - t0
         if proc.returncode:
@@ -151,13 +151,13 @@ def cli_bench(repeats: int) -> list[dict]:
         while time.time() < deadline and list(_Path(runtime).glob("stackcause/*.ready")):
             time.sleep(0.2)
 
-    print("stackcause place, 11 x 11, cap 100, sensor 2 mm, actuation 3 mm, 2 workers; wall of the whole command "
+    print(f"stackcause place, 11 x 11, cap 100, sensor 2 mm, actuation 3 mm, 2 workers, seed {seed}; wall of the whole command "
           "against the physics floor of the rollouts it simulated (2 cores)", flush=True)
     with create_backend("mujoco") as backend:
         for name, tower_file in towers.items():
             cold, first, warm, floors = [], [], [], []
             for _ in range(repeats):
-                floor, simulated, ref = cli_floor(tower_file, "examples/block.json", backend)
+                floor, simulated, ref = cli_floor(tower_file, "examples/block.json", backend, seed)
                 floors.append(floor)
                 w, a = place(tower_file, "--cold")
                 cold.append(w)
@@ -195,9 +195,10 @@ def main(argv=None) -> int:
                     help="adaptive modes to run against the exhaustive grid")
     ap.add_argument("--cli", action="store_true", help="only the CLI against its physics floor")
     ap.add_argument("--repeats", type=int, default=3, help="with --cli: interleaved rounds (medians quoted)")
+    ap.add_argument("--seed", type=int, default=0, help="with --cli: the queries' seed")
     args = ap.parse_args(argv)
     if args.cli:
-        rows = cli_bench(args.repeats)
+        rows = cli_bench(args.repeats, args.seed)
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(rows, f, indent=1)

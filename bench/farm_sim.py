@@ -18,8 +18,8 @@ What is real and what is modelled:
   job takes ``rollouts x rollout cost + per-job overhead``, the rollout cost measured on this machine's
   backend unless ``--rollout-ms`` is given) and links (one-way latency each way plus size / bandwidth).
 
-The load: ``--clients`` clients, each sending stability queries of ``--samples`` samples back to back, so
-the farm always has work. Reported per configuration: rollouts/s, against the ideal (workers / rollout
+The load: clients each sending stability queries of ``--samples`` samples back to back, enough of them that
+the jobs in flight could fill every credit one and a half times over, so the farm always has work. Reported per configuration: rollouts/s, against the ideal (workers / rollout
 cost), the coordinator's busy fraction and its CPU per job, and where the time of a saturated coordinator
 goes. A coordinator saturates when its CPU per job times the jobs per second the workers can do reaches
 one core: ``workers / (job rollouts x rollout cost) x coordinator CPU per job = 1``. What moves it: larger
@@ -33,6 +33,7 @@ import collections
 import heapq
 import itertools
 import json
+import math
 import statistics
 import time
 from dataclasses import dataclass
@@ -43,6 +44,7 @@ import numpy as np
 from stackcause import protocol
 from stackcause.coordinator import dispatch
 from stackcause.coordinator.admission import estimate_cost
+from stackcause.coordinator.plans import job_size
 from stackcause.coordinator.queries import BUILDERS
 from stackcause.coordinator.requests import Limits, parse_stability
 from stackcause.physics import RolloutOutcomes
@@ -207,6 +209,7 @@ class FarmSim:
         rate = self.rollouts_done / horizon
         return {
             "workers": cfg.workers, "blocks": cfg.blocks, "job_rollouts": cfg.job_rollouts,
+            "rollouts_per_job": self.rollouts_done / max(1, self.count["result"]),
             "latency_ms": 1000 * cfg.latency_s, "transport_us": 1e6 * cfg.transport_s,
             "rollouts_per_s": rate, "ideal_rollouts_per_s": ideal, "efficiency": rate / ideal,
             "coordinator_busy": min(1.0, self.coord_busy / horizon),
@@ -271,8 +274,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--rollout-ms", type=float, default=None, help="physics per rollout (default: measured here)")
     ap.add_argument("--transport-us", type=float, default=0.0, help="Zenoh's CPU per coordinator message")
     ap.add_argument("--worker-overhead-ms", type=float, default=0.5)
+    ap.add_argument("--credits", type=int, default=2, help="jobs in flight per worker slot")
     ap.add_argument("--samples", type=int, default=2000)
-    ap.add_argument("--clients", type=int, default=4, help="at least workers / 16 (enough jobs in flight)")
+    ap.add_argument("--clients", type=int, default=4,
+                    help="at least this many (more if needed to keep 1.5 x the credits in jobs in flight)")
     ap.add_argument("--duration", type=float, default=3.0, help="simulated seconds per configuration")
     ap.add_argument("--certify", action="store_true", help="certification on (default physics only)")
     ap.add_argument("--json", type=Path, default=None)
@@ -281,21 +286,26 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for blocks in args.blocks:
         rollout_s = args.rollout_ms / 1000 if args.rollout_ms else measure_rollout_s(blocks)
         print(f"{blocks} blocks: physics {1000 * rollout_s:.3f} ms per rollout; {args.samples}-sample stability queries "
-              f"from {args.clients} clients; transport {args.transport_us:g} us per message", flush=True)
-        print(f"{'workers':>7} {'job':>4} {'lat ms':>6} {'rollouts/s':>10} {'ideal':>8} {'eff':>5} {'coord busy':>10} "
+              f"from {args.clients}+ clients; transport {args.transport_us:g} us per message; {args.credits} credits per slot",
+              flush=True)
+        print(f"{'workers':>7} {'job':>5} {'lat ms':>6} {'rollouts/s':>10} {'ideal':>8} {'eff':>5} {'coord busy':>10} "
               f"{'coord ms/job':>12}  breakdown (ms/job)", flush=True)
         for workers in args.workers:
             for job in args.job_rollouts:
                 for lat in args.latency_ms:
-                    cfg = Config(workers=workers, blocks=blocks, samples=args.samples,
-                                 clients=max(args.clients, workers // 16),
+                    per_job = job_size(args.samples, job)
+                    jobs_per_query = min(math.ceil(args.samples / per_job), 64)  # 64: a plan's window
+                    # enough clients that the jobs in flight can fill every credit one and a half times over
+                    clients = max(args.clients, math.ceil(1.5 * workers * args.credits / jobs_per_query))
+                    cfg = Config(workers=workers, blocks=blocks, samples=args.samples, clients=clients,
                                  job_rollouts=job, rollout_s=rollout_s, worker_overhead_s=args.worker_overhead_ms / 1000,
                                  latency_s=lat / 1000, transport_s=args.transport_us / 1e6,
-                                 physics_only=not args.certify, duration_s=args.duration)
+                                 physics_only=not args.certify, duration_s=args.duration,
+                                 credits_per_slot=args.credits)
                     r = FarmSim(cfg).run()
                     rows.append(r)
                     kinds = ", ".join(f"{k} {v:.3f}" for k, v in sorted(r["coordinator_ms_by_kind_per_job"].items()))
-                    print(f"{workers:>7} {job:>4} {lat:>6g} {r['rollouts_per_s']:>10.0f} {r['ideal_rollouts_per_s']:>8.0f} "
+                    print(f"{workers:>7} {r['rollouts_per_job']:>5.0f} {lat:>6g} {r['rollouts_per_s']:>10.0f} {r['ideal_rollouts_per_s']:>8.0f} "
                           f"{r['efficiency']:>5.2f} {r['coordinator_busy']:>10.2f} {r['coordinator_ms_per_job']:>12.3f}  {kinds}",
                           flush=True)
     if args.json:

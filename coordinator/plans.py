@@ -58,6 +58,17 @@ class QueryPlan(Protocol):
     def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step: ...
 
 
+LARGE_QUERY_JOBS = 32
+
+
+def job_size(samples: int, base: int = DEFAULT_JOB_ROLLOUTS) -> int:
+    """Rollouts per job for a query of ``samples``: ``base`` for small queries (enough jobs to spread over the
+    workers), growing to ``4 x base`` for large ones (at least ``LARGE_QUERY_JOBS`` jobs), since each job costs
+    the coordinator and the worker a fixed amount on top of its rollouts. The split never changes an answer."""
+    base = max(1, int(base))
+    return max(base, min(4 * base, math.ceil(samples / LARGE_QUERY_JOBS)))
+
+
 def sample_chunks(n_samples: int, chunk: int) -> list[np.ndarray]:
     return [np.arange(lo, min(lo + chunk, n_samples)) for lo in range(0, n_samples, chunk)]
 
@@ -82,12 +93,12 @@ class StabilityPlan:
                  first: int = 8, refill: int = 16):
         self.request = request
         self.backend = request.backend
-        self.job_rollouts = max(1, int(job_rollouts))
+        self.deterministic = request.sensor_noise.is_zero
+        self.samples = 1 if self.deterministic else request.samples
+        self.job_rollouts = job_size(self.samples, job_rollouts)
         self.window = max(1, int(window))
         self.first = max(1, min(int(first), self.window))
         self.refill = max(1, int(refill))
-        self.deterministic = request.sensor_noise.is_zero
-        self.samples = 1 if self.deterministic else request.samples
         self._chunks = math.ceil(self.samples / self.job_rollouts)
         self._planned = 0  # chunks handed out so far, in order
         self._pending: set[int] = set()
