@@ -466,18 +466,13 @@ def tree_margins_batch(sizes: np.ndarray, masses: np.ndarray, poses: np.ndarray,
     xy = poses[..., :2]
     bottom, top = poses[..., 2] - hz, poses[..., 2] + hz
     # on[r, i, j]: block i rests on block j; table[r, i]: on the table
-    on = np.zeros((r, n, n), dtype=bool)
-    side = np.zeros(r, dtype=bool)
-    overlap = geometry.pairwise_overlap_depth(xy, axes)  # (R, n, n), every pair in one call
-    for i in range(n):
-        for j in range(n):
-            if i == j:
-                continue
-            depth = overlap[:, i, j]
-            on[:, i, j] = (np.abs(bottom[:, i] - top[:, j]) <= gap_m) & (depth > geometry.OVERLAP_EPS_M)
-            if j > i:
-                shared = np.minimum(top[:, i], top[:, j]) - np.maximum(bottom[:, i], bottom[:, j])
-                side |= (shared > gap_m) & (depth > -gap_m)  # touching or overlapping side by side
+    # every pair at once (R, n, n): row i against column j
+    depth = geometry.pairwise_overlap_depth(xy, axes)
+    on = (np.abs(bottom[:, :, None] - top[:, None, :]) <= gap_m) & (depth > geometry.OVERLAP_EPS_M)
+    on &= ~np.eye(n, dtype=bool)[None]
+    shared = np.minimum(top[:, :, None], top[:, None, :]) - np.maximum(bottom[:, :, None], bottom[:, None, :])
+    upper = np.triu(np.ones((n, n), dtype=bool), 1)[None]  # pairs j > i
+    side = ((shared > gap_m) & (depth > -gap_m) & upper).any(axis=(1, 2))  # touching or overlapping side by side
     table = np.abs(bottom) <= gap_m
     supports = on.sum(axis=2) + table
     tree = flat.all(axis=1) & (supports == 1).all(axis=1) & ~side
