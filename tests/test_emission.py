@@ -8,7 +8,7 @@ import numpy as np
 from stackcause.coordinator.local import run_plan
 from stackcause.coordinator.plans import StabilityPlan
 from stackcause.coordinator.requests import Limits, parse_stability
-from stackcause.noise import SensorNoise, sample_true_states
+from stackcause.noise import sample_true_states
 from stackcause.physics import RolloutOutcomes
 from tests.test_geometry_vectorised import column
 
