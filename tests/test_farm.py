@@ -159,7 +159,9 @@ def test_concurrent_queries_from_several_clients(farm):
 
 def test_a_client_that_stops_waiting_cancels_its_query(farm):
     samples = 20_000  # 10 noisy blocks: tens of seconds of work for two workers
-    big = {"tower": aligned(10).to_dict(), "samples": samples, "seed": 1,
+    # physics only: an aligned column's samples are certified, and since issue 15 the whole query is then
+    # answered inside the client's 1.5 s; the mechanics under test need rollouts in flight
+    big = {"tower": aligned(10).to_dict(), "samples": samples, "seed": 1, "physics_only": True,
            "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004}}
     with Client(farm.endpoint, timeout_s=60) as client:
         before = client.status()
