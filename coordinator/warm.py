@@ -196,6 +196,47 @@ def warm_client(backend: str, workers: int | None = None, timeout_s: float = 600
         os.close(fd)
 
 
+def farms() -> list[dict[str, Any]]:
+    """This user's running warm farms: pid, endpoint, backend and workers of each (from their ready files)."""
+    directory = private_directory()
+    out = []
+    for path in sorted(directory.glob("*.ready")):
+        ready = _read_ready(path)
+        if ready is not None and _is_warm_server(int(ready["pid"])):
+            out.append({**ready, "key": path.stem})
+    return out
+
+
+def stop(timeout_s: float = 30.0) -> list[dict[str, Any]]:
+    """End this user's warm farms now (SIGTERM: a running query is ended as the farm shuts down) and wait until
+    they are gone; the farms that were stopped. Only processes that are warm farm servers of this user get it."""
+    running = farms()
+    for farm in running:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(int(farm["pid"]), signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and any(_is_warm_server(int(f["pid"])) for f in running):
+        time.sleep(0.1)
+    left = [f for f in running if _is_warm_server(int(f["pid"]))]
+    if left:
+        raise FarmError(f"warm farm(s) {', '.join(str(f['pid']) for f in left)} did not end within {timeout_s:g} s",
+                        field="warm_farm")
+    return running
+
+
+def _is_warm_server(pid: int) -> bool:
+    """Whether ``pid`` is a live warm farm server of this user (its command line says so; not a zombie)."""
+    try:
+        info = os.stat(f"/proc/{pid}")
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            argv = f.read().split(b"\0")
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return _alive(pid) and sys.platform != "linux"
+    return info.st_uid == os.getuid() and state != "Z" and b"stackcause.coordinator.warm" in argv
+
+
 # --- the server ---------------------------------------------------------------------------------------------
 
 

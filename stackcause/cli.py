@@ -157,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     _farm_arguments(p)
     p.set_defaults(func=cmd_demo)
 
+    p = sub.add_parser("warm", help="this user's warm local farms (started by query commands): list them, or --stop them")
+    p.add_argument("--stop", action="store_true", help="end them now instead of after their idle time")
+    p.set_defaults(func=cmd_warm)
+
     p = sub.add_parser("examples", help="list the example towers, blocks and episodes that ship with stackcause")
     p.add_argument("--copy", type=Path, default=None, metavar="DIR", help="copy them into DIR (created if missing)")
     p.add_argument("--force", action="store_true", help="with --copy: overwrite files of the same name")
@@ -783,6 +787,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(f"  episode: {out / '3-episode.json'}", flush=True)
             print(f"  picture: {explanation_picture(episode, explanation, out / '3-explanation.png')}\n", flush=True)
     print(f"done in {time.monotonic() - started:.1f} s; pictures in {out}/")
+    return 0
+
+
+def cmd_warm(args: argparse.Namespace) -> int:
+    """List this user's warm local farms, or end them."""
+    from stackcause.coordinator import warm
+
+    running = warm.stop() if args.stop else warm.farms()
+    if not running:
+        print("no warm farm is running" + ("" if warm.enabled() else " (STACKCAUSE_WARM_FARM turns them off)"))
+        return 0
+    for farm in running:
+        print(f"{'stopped' if args.stop else 'running'}: {farm['backend']}, {farm['workers']} worker(s), pid {farm['pid']}, "
+              f"{farm['endpoint']}")
+    if not args.stop:
+        print(f"each ends itself after {warm.idle_seconds():g} s unused; stackcause warm --stop ends them now")
     return 0
 
 

@@ -81,6 +81,30 @@ def test_a_warm_farm_is_started_once_reused_answers_like_a_cold_one_and_ends_its
         shutil.rmtree(runtime, ignore_errors=True)
 
 
+def test_warm_lists_and_stops_the_farms_of_this_user():
+    runtime = Path(tempfile.mkdtemp(prefix="sc-warm-"))
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime), "STACKCAUSE_WARM_FARM": "1", "STACKCAUSE_WARM_IDLE_S": "600"}
+    directory = runtime / "stackcause"
+    try:
+        assert "no warm farm is running" in run(["warm"], env).stdout
+        first = run(["predict", "examples/tower5.json", "--workers", "1"], env)
+        assert first.returncode == 0, first.stderr
+        (ready,) = ready_files(directory)
+        pid = json.loads(ready.read_text())["pid"]
+        listed = run(["warm"], env)
+        assert listed.returncode == 0 and f"pid {pid}" in listed.stdout and "mujoco, 1 worker(s)" in listed.stdout
+        stopped = run(["warm", "--stop"], env, timeout=60)
+        assert stopped.returncode == 0, stopped.stderr
+        assert f"stopped: mujoco, 1 worker(s), pid {pid}" in stopped.stdout
+        assert not _alive(pid) and ready_files(directory) == []
+        workers = subprocess.run(["pgrep", "-f", f"--parent-pid {pid}"], capture_output=True, text=True)
+        assert workers.stdout.strip() == ""
+        assert "no warm farm is running" in run(["warm", "--stop"], env).stdout
+    finally:
+        _kill_farms(directory)
+        shutil.rmtree(runtime, ignore_errors=True)
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
