@@ -8,6 +8,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from stackcause import stats
+from stackcause.stats import sign_test_p
 
 from .model import CALIBRATION_BINS
 
@@ -140,16 +141,6 @@ def baseline_metrics(records: Sequence[dict[str, Any]], model_right: Sequence[bo
             "disagreeing_samples": int(sum(r["ensemble_disagreeing_samples"] for r in records)),
         }
     return out
-
-
-def sign_test_p(wins: int, losses: int) -> float:
-    """Exact two-sided sign test (McNemar's exact test) of wins against losses, ties dropped."""
-    n = wins + losses
-    if n == 0:
-        return 1.0
-    k = min(wins, losses)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
-    return float(min(1.0, 2 * tail))
 
 
 def paired_comparison(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> dict[str, Any]:

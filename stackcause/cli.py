@@ -558,17 +558,11 @@ def cmd_place(args: argparse.Namespace) -> int:
     sigma_m, sigma_yaw, source = _sensor_sigmas(args, seen, defaults.SENSOR_SIGMA_M, defaults.SENSOR_SIGMA_YAW_RAD)
     if seen is not None and not args.json:
         print(_perceived_text(args.tower, seen, (sigma_m, sigma_yaw, source)), flush=True)
-    options: dict[str, Any] = {}
+    options = _placement_options(args)
     if args.support is not None:
         options["support"] = args.support
-    if args.yaws is not None:
-        options["yaws"] = args.yaws
     if args.impute is not None:
         options["impute"] = args.impute
-    if not args.given_standing:
-        options["given_standing"] = False
-    if args.physics_only:
-        options["physics_only"] = True
     with _client(args) as client:
         with _progress(str(args.tower)) as bar:
             answer = client.placement(
@@ -640,13 +634,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     _require_pictures(args)
     tower = load_tower(args.tower, check_physics=False)
     blocks = [load_json_file(path, f"blocks[{k}]") for k, path in enumerate(args.blocks)]
-    options: dict[str, Any] = {"samples": args.samples, "beam": args.beam, "grid": args.grid}
-    if args.yaws is not None:
-        options["yaws"] = args.yaws
-    if not args.given_standing:
-        options["given_standing"] = False
-    if args.physics_only:
-        options["physics_only"] = True
+    options = {"samples": args.samples, "beam": args.beam, "grid": args.grid, **_placement_options(args)}
     with _client(args) as client:
         with _progress(str(args.tower)) as bar:
             answer = client.sequence(
@@ -788,6 +776,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(f"  picture: {explanation_picture(episode, explanation, out / '3-explanation.png')}\n", flush=True)
     print(f"done in {time.monotonic() - started:.1f} s; pictures in {out}/")
     return 0
+
+
+def _placement_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The request options `place` and `build` share, where they differ from the API's defaults."""
+    options: dict[str, Any] = {}
+    if args.yaws is not None:
+        options["yaws"] = args.yaws
+    if not args.given_standing:
+        options["given_standing"] = False
+    if args.physics_only:
+        options["physics_only"] = True
+    return options
 
 
 def cmd_warm(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""Binomial estimates and intervals used by every answer."""
+"""Binomial estimates, intervals and the paired sign test used by answers and evaluations."""
 
 from __future__ import annotations
 
@@ -20,3 +20,13 @@ def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float,
 
 def proportion(successes: int, trials: int) -> float:
     return successes / trials if trials > 0 else float("nan")
+
+
+def sign_test_p(wins: int, losses: int) -> float:
+    """Exact two-sided sign test (McNemar's exact test) of wins against losses, ties dropped."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    k = min(wins, losses)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return float(min(1.0, 2 * tail))

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -44,6 +43,7 @@ from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput
 from stackcause.noise import ActuationNoise, SensorNoise, perturb_poses, uniforms
 from stackcause.physics import SimSettings
+from stackcause.stats import sign_test_p
 from stackcause.tower import Block, Tower
 
 from ..local import run_plan
@@ -260,18 +260,8 @@ def summarise(cfg: TaskConfig, model_name: str, world_name: str, results: dict[s
             wins = sum(1 for a, b in zip(outs, g) if a.success and not b.success)
             losses = sum(1 for a, b in zip(outs, g) if b.success and not a.success)
             out["methods"][method]["vs_greedy"] = {"wins": wins, "losses": losses,
-                                                   "sign_test_p": _sign_test(wins, losses)}
+                                                   "sign_test_p": sign_test_p(wins, losses)}
     return out
-
-
-def _sign_test(wins: int, losses: int) -> float:
-    """Two-sided exact sign test on the discordant episodes."""
-    n = wins + losses
-    if n == 0:
-        return 1.0
-    k = min(wins, losses)
-    p = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
-    return min(1.0, 2 * p)
 
 
 def format_summary(summary: dict[str, Any]) -> str:

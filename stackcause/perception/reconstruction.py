@@ -307,10 +307,12 @@ def _rest_on_rays(blocks: list[tuple[BlockSpec, list[Transform], list[tuple[Mark
     the level is possible if the block there rests on something at that level (the table, or blocks
     whose tops are there and whose footprints it overlaps) and passes through no block placed before it
     (footprints overlapping by more than :data:`PASS_THROUGH_M` where their heights overlap). Its
-    markers' depth is the least certain thing they give, but still tells the level apart: of the
-    possible levels, the one nearest to where the markers put it is taken (with none possible, the
-    nearest; the conditioning or the residual check then refuses it). Of a block's hypotheses (a single
-    marker's two poses), the one whose resting block explains the rays best wins."""
+    markers' depth is the least certain thing they give, so it does not choose the level: of the possible
+    levels whose resting fits explain the corners (within the residual limit, and within
+    :data:`LEVEL_TIE_FACTOR` of the best), one is taken; two at which the tower stands make the view
+    ambiguous (an error naming the block and the levels). With none allowed, the best-fitting possible
+    level, else the one nearest the markers' depth (the residual check then refuses it). Of a block's
+    hypotheses (a single marker's two poses), the one whose resting block explains the rays best wins."""
     sizes = observation.sizes
     poses = observation.poses.copy()
     tops = np.zeros(len(blocks))
