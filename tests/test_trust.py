@@ -572,9 +572,19 @@ def test_the_embedded_farm_is_reachable_only_by_its_user(tmp_path):
                  f"c.insert_json5('connect/endpoints', json.dumps([{farm.endpoint!r}]))\n"
                  "c.insert_json5('scouting/multicast/enabled', 'false')\n"
                  "try:\n    zenoh.open(c)\nexcept Exception as e:\n    print('refused', e)\nelse:\n    print('connected')\n")
-        out = subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable, "-c",
-                              probe], capture_output=True, text=True, timeout=60)
-        assert out.stdout.startswith("refused"), out.stdout + out.stderr
+        as_nobody = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups"]
+        # At the socket itself, with the system's interpreter (the checkout's venv may be unreadable to others,
+        # as in a clone under a private temporary folder): the private folder refuses the connection.
+        path = farm.endpoint.split("/", 1)[1]
+        raw = subprocess.run([*as_nobody, str(Path(sys.base_prefix) / "bin" / "python3"), "-c",
+                              "import socket, sys\ns = socket.socket(socket.AF_UNIX)\n"
+                              "try:\n    s.connect(sys.argv[1])\nexcept OSError as e:\n    print('refused', e)\n"
+                              "else:\n    print('connected')\n", path], capture_output=True, text=True, timeout=60)
+        assert raw.stdout.startswith("refused"), raw.stdout + raw.stderr
+        can_import = subprocess.run([*as_nobody, sys.executable, "-c", "import zenoh"], capture_output=True).returncode == 0
+        if can_import:  # and through zenoh, as another user's client would try
+            out = subprocess.run([*as_nobody, sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+            assert out.stdout.startswith("refused"), out.stdout + out.stderr
         mine = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
         assert mine.stdout.startswith("connected"), mine.stdout + mine.stderr
     assert not folder.exists()
