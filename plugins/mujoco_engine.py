@@ -119,6 +119,9 @@ _FATAL_WARNINGS = (
     mujoco.mjtWarning.mjWARN_CNSTRFULL,
 )
 _FATAL_IDS = np.array([int(w) for w in _FATAL_WARNINGS])
+# the same warnings as one slice of the counters where their ids are consecutive (MuJoCo 4: 1..5)
+_FATAL_SLICE = (slice(int(_FATAL_IDS.min()), int(_FATAL_IDS.max()) + 1)
+                if np.ptp(_FATAL_IDS) + 1 == len(_FATAL_IDS) else None)
 
 
 def _number(name: str, value: Any, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False) -> float:
@@ -428,7 +431,24 @@ class Termination:
     the same instants. :meth:`check` takes the state of rollouts ``ids`` at check
     j and says which of them are now finished. After a fall a rollout runs on to
     the first check at least ``fall_grace_s`` later, even past ``horizon_s``.
+
+    Cost. A check runs at every 10 ms step, so it is written for few numpy calls:
+    the state of the rollouts being checked is held compacted in the order of
+    their ids (gathered once, not at every check; rows leave it when they
+    finish), the initial orientation's parts are split once, the cross product
+    is two products of permuted components, and work that cannot change
+    anything at this check is skipped (no fall bookkeeping without a crossing,
+    no quiet-run bookkeeping while no rollout is quiet, no standing test before
+    ``settle_time_s``). Every quantity is computed with the same floating-point
+    operations in the same order as the plain form (bench/engine_reference.py,
+    ``ReferenceTermination``), so outcomes are bit for bit the same
+    (tests/test_engine_fast_paths.py).
     """
+
+    _YZX = np.array([1, 2, 0])
+    _ZXY = np.array([2, 0, 1])
+    # per-rollout state that changes at checks, held compacted for the rollouts being checked
+    _MUTABLE = ("fell", "fall_step", "slow_checks", "run_tilt", "block_fell", "max_disp", "max_tilt")
 
     def __init__(self, qpos0: np.ndarray, n_blocks: int, settings: SimSettings, timestep_s: float):
         rollouts = qpos0.shape[0]
@@ -439,19 +459,30 @@ class Termination:
         self.horizon_steps = _steps(settings.horizon_s, timestep_s)
         self.grace_steps = _steps(settings.fall_grace_s, timestep_s)
         self.max_tilt_rad = math.radians(settings.fall_tilt_deg)
+        self.growth_rad = math.radians(settings.rest_tilt_growth_deg)
         q0 = qpos0.reshape(rollouts, n_blocks, 7)
-        self.pos0 = q0[..., 0:3].copy()
-        self.quat0 = q0[..., 3:7].copy()
+        # the initial pose's parts, each contiguous: position, w, (x y z), (x y z) permuted for the cross product
+        self._initial = {
+            "pos0": np.ascontiguousarray(q0[..., 0:3]),
+            "w0": np.ascontiguousarray(q0[..., 3]),
+            "w0_": np.ascontiguousarray(q0[..., 3:4]),
+            "v0": np.ascontiguousarray(q0[..., 4:7]),
+            "v0_yzx": np.ascontiguousarray(q0[..., 4:7][..., self._YZX]),
+            "v0_zxy": np.ascontiguousarray(q0[..., 4:7][..., self._ZXY]),
+        }
+        # every rollout's state; rows of the rollouts being checked are current in self._active
         self.fell = np.zeros(rollouts, dtype=bool)
         self.fall_step = np.full(rollouts, -1, dtype=np.int64)
         self.slow_checks = np.zeros(rollouts, dtype=np.int64)
         self.run_tilt = np.zeros((rollouts, n_blocks))  # each block's tilt at the first check of its quiet run
-        self.growth_rad = math.radians(settings.rest_tilt_growth_deg)
         self.end_step = np.zeros(rollouts, dtype=np.int64)
         self.block_fell = np.zeros((rollouts, n_blocks), dtype=bool)
         self.max_disp = np.zeros(rollouts)
         self.max_tilt = np.zeros(rollouts)
         self.final_qpos = qpos0.copy()
+        self._ids = np.arange(rollouts)
+        self._active = {**{k: v.copy() for k, v in self._initial.items()},
+                        **{k: getattr(self, k).copy() for k in self._MUTABLE}}
 
     def steps_at(self, check: int) -> int:
         """Steps from the start to check number ``check`` (1-based)."""
@@ -462,50 +493,92 @@ class Termination:
         """Steps between check ``check - 1`` and check ``check``."""
         return self.steps_at(check) - self.steps_at(check - 1)
 
+    def _store(self) -> None:
+        """Write the compacted rows back to every rollout's state."""
+        for k in self._MUTABLE:
+            getattr(self, k)[self._ids] = self._active[k]
+
+    def _select(self, ids: np.ndarray) -> None:
+        """Make ``ids`` the rollouts being checked (the loop driver checks one rollout at a time)."""
+        self._store()
+        self._ids = np.array(ids, copy=True)
+        self._active = {**{k: v[ids] for k, v in self._initial.items()},
+                        **{k: getattr(self, k)[ids] for k in self._MUTABLE}}
+
     def check(self, ids: np.ndarray, check: int, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """Rollouts ``ids`` at check number ``check``: return the mask of those now finished."""
+        if ids is not self._ids and not (ids.shape == self._ids.shape and np.array_equal(ids, self._ids)):
+            self._select(ids)
         s = self.settings
+        a = self._active
         step = self.steps_at(check)
-        q = qpos.reshape(len(ids), self.n, 7)
-        v = qvel.reshape(len(ids), self.n, 6)
-        disp = np.linalg.norm(q[..., 0:3] - self.pos0[ids], axis=-1)
-        tilt = tilt_rad(self.quat0[ids], q[..., 3:7])
+        k = len(ids)
+        q = qpos.reshape(k, self.n, 7)
+        v = qvel.reshape(k, self.n, 6)
+        # displacement and tilt of every block (tilt: angle of conj(q0) * q, with atan2, see tilt_rad)
+        d = q[..., 0:3] - a["pos0"]
+        disp = np.sqrt(np.add.reduce(d * d, axis=-1))
+        w1, v1 = q[..., 3], q[..., 4:7]
+        w = a["w0"] * w1 + np.add.reduce(a["v0"] * v1, axis=-1)
+        cross = a["v0_yzx"] * v1[..., self._ZXY] - a["v0_zxy"] * v1[..., self._YZX]
+        vec = a["w0_"] * v1 - w1[..., None] * a["v0"] - cross
+        tilt = 2.0 * np.arctan2(np.sqrt(np.add.reduce(vec * vec, axis=-1)), np.abs(w))
         over = (disp > s.fall_displacement_m) | (tilt > self.max_tilt_rad)
-        self.max_disp[ids] = np.maximum(self.max_disp[ids], disp.max(axis=1))
-        self.max_tilt[ids] = np.maximum(self.max_tilt[ids], tilt.max(axis=1))
+        np.maximum(a["max_disp"], disp.max(axis=1), out=a["max_disp"])
+        np.maximum(a["max_tilt"], tilt.max(axis=1), out=a["max_tilt"])
 
-        falling = self.fell[ids]
-        newly = ~falling & over.any(axis=1)
-        self.fell[ids[newly]] = True
-        self.fall_step[ids[newly]] = step
-        self.block_fell[ids[newly]] = over[newly]  # the blocks that made it fall
-        falling |= newly
+        falling = a["fell"]  # updated in place
+        crossing = over.any(axis=1)
+        if crossing.any():
+            newly = crossing & ~falling
+            if newly.any():
+                falling[newly] = True
+                a["fall_step"][newly] = step
+                a["block_fell"][newly] = over[newly]  # the blocks that made it fall
 
-        slow = (np.linalg.norm(v[..., 0:3], axis=-1) < s.rest_linear_speed_m_s) & (
-            np.linalg.norm(v[..., 3:6], axis=-1) < s.rest_angular_speed_rad_s
+        lin, ang = v[..., 0:3], v[..., 3:6]
+        slow = (np.sqrt(np.add.reduce(lin * lin, axis=-1)) < s.rest_linear_speed_m_s) & (
+            np.sqrt(np.add.reduce(ang * ang, axis=-1)) < s.rest_angular_speed_rad_s
         )
         quiet = slow.all(axis=1)
-        run_tilt = self.run_tilt[ids]
-        starting = quiet & (self.slow_checks[ids] == 0)
-        run_tilt[starting] = tilt[starting]
-        turning = quiet & ~starting & ((tilt - run_tilt) > self.growth_rad).any(axis=1)
-        run_tilt[turning] = tilt[turning]  # still turning: the quiet run starts again here
-        self.run_tilt[ids] = run_tilt
-        slow_checks = np.where(quiet, np.where(turning, 1, self.slow_checks[ids] + 1), 0)
-        self.slow_checks[ids] = slow_checks
+        slow_checks = a["slow_checks"]
+        if quiet.any():
+            run_tilt = a["run_tilt"]
+            starting = quiet & (slow_checks == 0)
+            run_tilt[starting] = tilt[starting]
+            turning = quiet & ~starting & ((tilt - run_tilt) > self.growth_rad).any(axis=1)
+            run_tilt[turning] = tilt[turning]  # still turning: the quiet run starts again here
+            slow_checks[:] = np.where(quiet, np.where(turning, 1, slow_checks + 1), 0)
+        else:
+            slow_checks[:] = 0
 
-        stood = ~falling & (
-            ((step >= self.settle_steps) & (slow_checks >= s.rest_checks)) | (step >= self.horizon_steps)
-        )
-        grace_over = falling & (step >= self.fall_step[ids] + self.grace_steps)
-        done = stood | grace_over
-        self.end_step[ids[stood]] = step
-        self.end_step[ids[grace_over]] = self.fall_step[ids[grace_over]]
-        self.block_fell[ids[grace_over]] |= over[grace_over]  # ... and those the collapse carried
+        if step >= self.horizon_steps:
+            stood = ~falling
+        elif step >= self.settle_steps:
+            stood = ~falling & (slow_checks >= s.rest_checks)
+        else:
+            stood = None
+        grace_over = falling & (step >= a["fall_step"] + self.grace_steps) if falling.any() else None
+        if stood is None and grace_over is None:
+            return np.zeros(k, dtype=bool)
+        done = stood if grace_over is None else grace_over if stood is None else stood | grace_over
+        if not done.any():
+            return done
+        if stood is not None:
+            self.end_step[ids[stood]] = step
+        if grace_over is not None:
+            self.end_step[ids[grace_over]] = a["fall_step"][grace_over]
+            a["block_fell"][grace_over] |= over[grace_over]  # ... and those the collapse carried
         self.final_qpos[ids[done]] = qpos[done]
+        for key in self._MUTABLE:
+            getattr(self, key)[ids[done]] = a[key][done]
+        keep = ~done
+        self._ids = ids[keep]
+        self._active = {key: value[keep] for key, value in a.items()}
         return done
 
     def outcomes(self, record_final_poses: bool) -> RolloutOutcomes:
+        self._store()
         return RolloutOutcomes(
             fell=self.fell.copy(),
             block_fell=self.block_fell.copy(),
@@ -682,6 +755,9 @@ def _run_batch(
         entry.expanded = True
     ids = np.arange(rollouts, dtype=np.int32)
     qpos, qvel, warning = batch.bind("qpos"), batch.bind("qvel"), batch.warning
+    # the fatal counters of this call's rows: all zero after the reset, and a finished row is no longer stepped,
+    # so "any of them set" is "any set in a running rollout", one call instead of a gather per check
+    fatal_counts = warning[:rollouts, _FATAL_SLICE, 1] if _FATAL_SLICE is not None else None
     try:
         batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         qpos[:rollouts] = qpos0
@@ -689,10 +765,11 @@ def _run_batch(
         while ids.size:
             check += 1
             batch.step(ids, nstep=term.steps_before(check))
-            bad = (warning[ids][:, _FATAL_IDS, 1] > 0).any(axis=1)
-            if bad.any():
-                first = int(ids[np.argmax(bad)])
-                _fail(int(rows[first]), warning[first], term.steps_at(check))
+            if fatal_counts is None or fatal_counts.any():
+                bad = (warning[ids][:, _FATAL_IDS, 1] > 0).any(axis=1)
+                if bad.any():
+                    first = int(ids[np.argmax(bad)])
+                    _fail(int(rows[first]), warning[first], term.steps_at(check))
             done = term.check(ids, check, qpos[ids], qvel[ids])
             ids = ids[~done]
     except _mjbatch.SimulationError as exc:
