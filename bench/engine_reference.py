@@ -2,8 +2,10 @@
 
 ``ReferenceTermination`` is MuJoCo's termination rule as it was before issue 15 made the check lean
 (plugins/mujoco_engine.py ``Termination``): the same rule, one numpy expression per quantity, every
-per-rollout array gathered and scattered by ``ids`` at every check. ``reference_path()`` runs a MuJoCo
-backend on it. tests/test_engine_fast_paths.py holds the new code to these bit for bit.
+per-rollout array gathered and scattered by ``ids`` at every check. PyBullet's former path is one
+``stepSimulation`` call per step (plugins/pybullet_engine.py now steps the steps between two checks in
+one call where that is exact). ``reference_path()`` runs both backends on their former paths.
+tests/test_engine_fast_paths.py holds the new code to these bit for bit.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from typing import Iterator
 
 import numpy as np
 
-from plugins import mujoco_engine
+from plugins import mujoco_engine, pybullet_engine
 from plugins.mujoco_engine import RolloutOutcomes, SimSettings, qpos_to_poses
 
 
@@ -136,10 +138,12 @@ class ReferenceTermination:
 
 @contextlib.contextmanager
 def reference_path() -> Iterator[None]:
-    """MuJoCo backends step with :class:`ReferenceTermination` inside the block (not thread-safe)."""
-    saved = mujoco_engine.Termination
+    """Inside the block MuJoCo backends check with :class:`ReferenceTermination` and PyBullet backends make
+    one stepSimulation call per step (process-wide, not thread-safe)."""
+    saved = mujoco_engine.Termination, pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL
     mujoco_engine.Termination = ReferenceTermination
+    pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL = False
     try:
         yield
     finally:
-        mujoco_engine.Termination = saved
+        mujoco_engine.Termination, pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL = saved

@@ -401,9 +401,55 @@ def _tilt_deg(min_abs_dot: float) -> float:
     return math.degrees(2.0 * math.acos(min(1.0, min_abs_dot)))
 
 
+# Step the steps between two checks in one stepSimulation call (``numSubSteps``) where that is exact
+# (:func:`substeps_exact`); bench/engine_reference.py turns it off to time the former path.
+STEP_BETWEEN_CHECKS_IN_ONE_CALL = True
+
+
+def substeps_exact(count: int, timestep_s: float) -> bool:
+    """Whether one stepSimulation of ``count`` substeps is ``count`` plain steps of ``timestep_s``.
+
+    PyBullet steps ``fixedTimeStep`` with ``numSubSteps`` = k as Bullet's
+    ``stepSimulation(k * dt, k, (k * dt) / k)``: it adds k * dt to the world's clock, takes
+    ``int(clock / substep)`` substeps (at most k) and keeps the rest of the clock for the next call.
+    That is k steps of exactly ``timestep_s`` with nothing left over when, in doubles, (k * dt) / k is dt,
+    the clock divided by it is k, and k substeps use up the clock. Gravity is applied once per call and
+    forces are cleared after its last substep, which for blocks under gravity alone is the same force at
+    every substep (tests/test_engine_fast_paths.py compares every outcome with one call per step)."""
+    total = count * timestep_s
+    sub = total / count
+    return count > 1 and sub == timestep_s and int(total / sub) == count and total - count * sub == 0.0
+
+
+class _Stepper:
+    """Advances one fresh world by a number of steps, in one call where :func:`substeps_exact` allows."""
+
+    def __init__(self, client: int, timestep_s: float):
+        self.client = client
+        self.dt = timestep_s
+        self.substeps = 0  # what the world is set to: configure_world leaves plain steps (numSubSteps 0)
+        self._exact: dict[int, bool] = {}
+
+    def advance(self, count: int) -> None:
+        client = self.client
+        exact = self._exact.get(count)
+        if exact is None:
+            exact = self._exact[count] = STEP_BETWEEN_CHECKS_IN_ONE_CALL and substeps_exact(count, self.dt)
+        want = count if exact else 0
+        if want != self.substeps:
+            pb.setPhysicsEngineParameter(fixedTimeStep=self.dt * want if want else self.dt, numSubSteps=want,
+                                         physicsClientId=client)
+            self.substeps = want
+        if exact:
+            pb.stepSimulation(physicsClientId=client)
+            return
+        for _ in range(count):
+            pb.stepSimulation(physicsClientId=client)
+
+
 def run_rollout(client: int, ids: Sequence[int], pose: np.ndarray, sched: CheckSchedule) -> RolloutResult:
     """Step a built world under the termination rules of ``sched``."""
-    step = pb.stepSimulation
+    advance = _Stepper(client, sched.dt).advance
     get_pose = pb.getBasePositionAndOrientation
     get_vel = pb.getBaseVelocity
     rows = pose.tolist()
@@ -427,8 +473,7 @@ def run_rollout(client: int, ids: Sequence[int], pose: np.ndarray, sched: CheckS
     fell_at = -1
     last: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
     while True:
-        for _ in range(counts[j]):
-            step(physicsClientId=client)
+        advance(counts[j])
         last = [get_pose(b, physicsClientId=client) for b in ids]
         crossed = False
         for k, ((pos, orn), (_, q0)) in enumerate(zip(last, bodies)):
@@ -496,8 +541,7 @@ def run_rollout(client: int, ids: Sequence[int], pose: np.ndarray, sched: CheckS
     end_time = fell_time + sched.grace_s - 1e-9
     while times[j] < end_time and j + 1 < len(counts):
         j += 1
-        for _ in range(counts[j]):
-            step(physicsClientId=client)
+        advance(counts[j])
         last = [get_pose(b, physicsClientId=client) for b in ids]
         for (pos, orn), q0 in zip(last, init):
             dx = pos[0] - q0[0]

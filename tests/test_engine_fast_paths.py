@@ -156,3 +156,37 @@ def test_the_check_alone_matches_the_reference_row_by_row():
             assert np.array_equal(new.check(part, check, q.reshape(len(part), -1), z),
                                   old.check(part, check, q.reshape(len(part), -1), z))
     assert_identical(new.outcomes(True), old.outcomes(True))
+
+
+# --------------------------------------------------------------------------- PyBullet: steps between checks in one call
+
+
+def test_pybullet_substeps_are_exact_at_the_defaults_and_refused_where_they_would_not_be():
+    from plugins.pybullet_engine import DEFAULT_TIMESTEP_S, substeps_exact
+
+    assert substeps_exact(20, DEFAULT_TIMESTEP_S)  # 2 kHz, 10 ms checks: the fast path is the one taken
+    assert not substeps_exact(1, DEFAULT_TIMESTEP_S)
+    assert not substeps_exact(3, 0.1)  # 3 * 0.1 / 3 is not 0.1 in doubles
+
+
+@pytest.mark.parametrize("options", [{}, {"timestep_s": 1 / 480, "solver_iterations": 100}],
+                         ids=["defaults", "480 Hz: 5 and 4 steps between checks"])
+def test_pybullet_outcomes_are_bit_identical_to_one_call_per_step(options):
+    pytest.importorskip("pybullet")
+    from plugins.pybullet_engine import PybulletBackend
+
+    scene, poses = _staircase_cases()
+    poses = np.concatenate([poses[:10], noisy_poses(scene, 6, sd_m=0.012, seed=3)])  # stands, tips and falls
+    settings = SimSettings(record_final_poses=True)
+    b = PybulletBackend(**options)
+    try:
+        new, old = both(b, scene, poses, settings)
+        assert_identical(new, old)
+        assert 0 < new.fell.sum() < len(poses)
+        r, n = 6, poses.shape[1]
+        rng = np.random.default_rng(2)
+        params = RolloutParameters(mass_kg=rng.uniform(0.05, 0.2, (r, n)), com_offset_m=rng.normal(0, 0.002, (r, n, 3)))
+        new, old = both(b, scene, poses[:6], SimSettings(fall_grace_s=0.0, record_final_poses=True), params)
+        assert_identical(new, old)
+    finally:
+        b.close()
