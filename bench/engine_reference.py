@@ -16,8 +16,8 @@ from typing import Iterator
 
 import numpy as np
 
-from plugins import mujoco_engine, pybullet_engine
-from plugins.mujoco_engine import RolloutOutcomes, SimSettings, qpos_to_poses
+from stackcause.plugins import mujoco_engine, pybullet_engine
+from stackcause.plugins.mujoco_engine import RolloutOutcomes, SimSettings, qpos_to_poses
 
 
 def tilt_rad(quat0: np.ndarray, quat: np.ndarray) -> np.ndarray:

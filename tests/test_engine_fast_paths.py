@@ -15,8 +15,8 @@ import pytest
 pytest.importorskip("mujoco")
 
 from bench.engine_reference import ReferenceTermination, reference_path  # noqa: E402
-from plugins import mujoco_engine  # noqa: E402
-from plugins.mujoco_engine import MujocoBackend  # noqa: E402
+from stackcause.plugins import mujoco_engine  # noqa: E402
+from stackcause.plugins.mujoco_engine import MujocoBackend  # noqa: E402
 from stackcause.noise import SensorNoise, sample_true_states  # noqa: E402
 from stackcause.physics import RolloutOutcomes, RolloutParameters, SimSettings  # noqa: E402
 from stackcause.tower import load_tower, parse_tower  # noqa: E402
@@ -162,7 +162,7 @@ def test_the_check_alone_matches_the_reference_row_by_row():
 
 
 def test_pybullet_substeps_are_exact_at_the_defaults_and_refused_where_they_would_not_be():
-    from plugins.pybullet_engine import DEFAULT_TIMESTEP_S, substeps_exact
+    from stackcause.plugins.pybullet_engine import DEFAULT_TIMESTEP_S, substeps_exact
 
     assert substeps_exact(20, DEFAULT_TIMESTEP_S)  # 2 kHz, 10 ms checks: the fast path is the one taken
     assert not substeps_exact(1, DEFAULT_TIMESTEP_S)
@@ -173,7 +173,7 @@ def test_pybullet_substeps_are_exact_at_the_defaults_and_refused_where_they_woul
                          ids=["defaults", "480 Hz: 5 and 4 steps between checks"])
 def test_pybullet_outcomes_are_bit_identical_to_one_call_per_step(options):
     pytest.importorskip("pybullet")
-    from plugins.pybullet_engine import PybulletBackend
+    from stackcause.plugins.pybullet_engine import PybulletBackend
 
     scene, poses = _staircase_cases()
     poses = np.concatenate([poses[:10], noisy_poses(scene, 6, sd_m=0.012, seed=3)])  # stands, tips and falls
@@ -190,3 +190,17 @@ def test_pybullet_outcomes_are_bit_identical_to_one_call_per_step(options):
         assert_identical(new, old)
     finally:
         b.close()
+
+
+def test_the_reference_path_reaches_the_backends_the_registry_creates():
+    """The bench times create_backend's backends: the swap must reach the module they run in."""
+    from stackcause.backends import create_backend
+    from stackcause.plugins import pybullet_engine
+
+    with create_backend("mujoco") as b:
+        module = __import__(type(b).__module__, fromlist=["Termination"])
+        assert module is mujoco_engine
+        with reference_path():
+            assert module.Termination is ReferenceTermination
+            assert pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL is False
+        assert module.Termination is not ReferenceTermination
