@@ -2,7 +2,8 @@
 
 ``ReferenceTermination`` is MuJoCo's termination rule as it was before issue 15 made the check lean
 (plugins/mujoco_engine.py ``Termination``): the same rule, one numpy expression per quantity, every
-per-rollout array gathered and scattered by ``ids`` at every check. PyBullet's former path is one
+per-rollout array gathered and scattered by ``ids`` at every check; ``reference_snap_to_contact`` is its
+snapping with one numpy pass per pair of blocks. PyBullet's former path is one
 ``stepSimulation`` call per step (plugins/pybullet_engine.py now steps the steps between two checks in
 one call where that is exact). ``reference_path()`` runs both backends on their former paths.
 tests/test_engine_fast_paths.py holds the new code to these bit for bit.
@@ -136,14 +137,48 @@ class ReferenceTermination:
         )
 
 
+def reference_snap_to_contact(scene, poses: np.ndarray, tilt_deg: float, gap_m: float) -> np.ndarray:
+    """MuJoCo's snapping before issue 15: each block below checked in its own numpy pass."""
+    from stackcause.conditioning import lay_flat
+    from stackcause.geometry import OVERLAP_EPS_M, footprint_axes, half_height, pairwise_overlap_depth
+
+    sizes = np.array([b.size_m for b in scene.bodies], dtype=float)
+    out = poses.copy()
+    if tilt_deg > 0:
+        flat, angle = lay_flat(poses[..., 3:7])
+        small = (angle > 0) & (angle < math.radians(tilt_deg))
+        if small.any():
+            out[..., 3:7] = np.where(small[..., None], flat, poses[..., 3:7])
+    if gap_m <= 0:
+        return out
+    hz = half_height(sizes[None], out[..., 3:7])  # (R, n)
+    hz_seen = half_height(sizes[None], poses[..., 3:7])
+    axes = footprint_axes(sizes[None], out[..., 3:7])
+    top = np.zeros(hz.shape)  # after snapping
+    overlap = pairwise_overlap_depth(out[..., :2], axes) > OVERLAP_EPS_M  # every pair in one call
+    for i in range(scene.n_blocks):
+        bottom = poses[:, i, 2] - hz_seen[:, i]
+        base = np.where(np.abs(bottom) <= gap_m, 0.0, -np.inf)
+        for j in range(i):
+            touching = (np.abs(poses[:, j, 2] + hz_seen[:, j] - bottom) <= gap_m) & overlap[:, i, j]
+            base = np.where(touching, np.maximum(base, top[:, j]), base)
+        near = np.isfinite(base)
+        out[:, i, 2] = np.where(near, base + hz[:, i], out[:, i, 2])
+        top[:, i] = out[:, i, 2] + hz[:, i]
+    return out
+
+
 @contextlib.contextmanager
 def reference_path() -> Iterator[None]:
-    """Inside the block MuJoCo backends check with :class:`ReferenceTermination` and PyBullet backends make
+    """Inside the block MuJoCo backends check with :class:`ReferenceTermination` and snap with
+    :func:`reference_snap_to_contact`, and PyBullet backends make
     one stepSimulation call per step (process-wide, not thread-safe)."""
-    saved = mujoco_engine.Termination, pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL
+    saved = mujoco_engine.Termination, mujoco_engine.snap_to_contact, pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL
     mujoco_engine.Termination = ReferenceTermination
+    mujoco_engine.snap_to_contact = reference_snap_to_contact
     pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL = False
     try:
         yield
     finally:
-        mujoco_engine.Termination, pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL = saved
+        (mujoco_engine.Termination, mujoco_engine.snap_to_contact,
+         pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL) = saved

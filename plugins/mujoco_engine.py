@@ -390,13 +390,14 @@ def snap_to_contact(scene: Scene, poses: np.ndarray, tilt_deg: float, gap_m: flo
     axes = footprint_axes(sizes[None], out[..., 3:7])
     top = np.zeros(hz.shape)  # after snapping
     overlap = pairwise_overlap_depth(out[..., :2], axes) > OVERLAP_EPS_M  # every pair in one call
+    top_seen = poses[..., 2] + hz_seen
     for i in range(scene.n_blocks):
         # near-contacts are judged in the poses as given, so small offsets do not add up along a column
         bottom = poses[:, i, 2] - hz_seen[:, i]
         base = np.where(np.abs(bottom) <= gap_m, 0.0, -np.inf)
-        for j in range(i):
-            touching = (np.abs(poses[:, j, 2] + hz_seen[:, j] - bottom) <= gap_m) & overlap[:, i, j]
-            base = np.where(touching, np.maximum(base, top[:, j]), base)
+        if i:  # the highest snapped top among the blocks below that it touches (all of them at once)
+            touching = (np.abs(top_seen[:, :i] - bottom[:, None]) <= gap_m) & overlap[:, i, :i]
+            base = np.maximum(base, np.where(touching, top[:, :i], -np.inf).max(axis=1))
         near = np.isfinite(base)
         out[:, i, 2] = np.where(near, base + hz[:, i], out[:, i, 2])
         top[:, i] = out[:, i, 2] + hz[:, i]
@@ -448,7 +449,7 @@ class Termination:
     _YZX = np.array([1, 2, 0])
     _ZXY = np.array([2, 0, 1])
     # per-rollout state that changes at checks, held compacted for the rollouts being checked
-    _MUTABLE = ("fell", "fall_step", "slow_checks", "run_tilt", "block_fell", "max_disp", "max_tilt")
+    _MUTABLE = ("fell", "fall_step", "slow_checks", "run_tilt", "block_fell", "maxima")
 
     def __init__(self, qpos0: np.ndarray, n_blocks: int, settings: SimSettings, timestep_s: float):
         rollouts = qpos0.shape[0]
@@ -460,6 +461,8 @@ class Termination:
         self.grace_steps = _steps(settings.fall_grace_s, timestep_s)
         self.max_tilt_rad = math.radians(settings.fall_tilt_deg)
         self.growth_rad = math.radians(settings.rest_tilt_growth_deg)
+        self._fall_limits = np.array([settings.fall_displacement_m, self.max_tilt_rad])  # against (disp, tilt)
+        self._rest_limits = np.array([settings.rest_linear_speed_m_s, settings.rest_angular_speed_rad_s])
         q0 = qpos0.reshape(rollouts, n_blocks, 7)
         # the initial pose's parts, each contiguous: position, w, (x y z), (x y z) permuted for the cross product
         self._initial = {
@@ -477,8 +480,7 @@ class Termination:
         self.run_tilt = np.zeros((rollouts, n_blocks))  # each block's tilt at the first check of its quiet run
         self.end_step = np.zeros(rollouts, dtype=np.int64)
         self.block_fell = np.zeros((rollouts, n_blocks), dtype=bool)
-        self.max_disp = np.zeros(rollouts)
-        self.max_tilt = np.zeros(rollouts)
+        self.maxima = np.zeros((rollouts, 2))  # largest displacement and tilt so far
         self.final_qpos = qpos0.copy()
         self._ids = np.arange(rollouts)
         self._active = {**{k: v.copy() for k, v in self._initial.items()},
@@ -515,17 +517,24 @@ class Termination:
         k = len(ids)
         q = qpos.reshape(k, self.n, 7)
         v = qvel.reshape(k, self.n, 6)
-        # displacement and tilt of every block (tilt: angle of conj(q0) * q, with atan2, see tilt_rad)
-        d = q[..., 0:3] - a["pos0"]
-        disp = np.sqrt(np.add.reduce(d * d, axis=-1))
+        # displacement and tilt of every block (tilt: angle of conj(q0) * q, with atan2, see tilt_rad); the
+        # displacement and the rotation's vector part side by side, so one reduction gives both norms
         w1, v1 = q[..., 3], q[..., 4:7]
-        w = a["w0"] * w1 + np.add.reduce(a["v0"] * v1, axis=-1)
-        cross = a["v0_yzx"] * v1[..., self._ZXY] - a["v0_zxy"] * v1[..., self._YZX]
-        vec = a["w0_"] * v1 - w1[..., None] * a["v0"] - cross
-        tilt = 2.0 * np.arctan2(np.sqrt(np.add.reduce(vec * vec, axis=-1)), np.abs(w))
-        over = (disp > s.fall_displacement_m) | (tilt > self.max_tilt_rad)
-        np.maximum(a["max_disp"], disp.max(axis=1), out=a["max_disp"])
-        np.maximum(a["max_tilt"], tilt.max(axis=1), out=a["max_tilt"])
+        pair = np.empty((k, self.n, 2, 3))
+        np.subtract(q[..., 0:3], a["pos0"], out=pair[:, :, 0])
+        cross = a["v0_yzx"] * v1[..., self._ZXY]
+        cross -= a["v0_zxy"] * v1[..., self._YZX]
+        vec = a["w0_"] * v1
+        vec -= w1[..., None] * a["v0"]
+        np.subtract(vec, cross, out=pair[:, :, 1])
+        w = a["w0"] * w1
+        w += np.add.reduce(a["v0"] * v1, axis=-1)
+        moved = np.sqrt(np.add.reduce(pair * pair, axis=-1))  # (k, n, 2): displacement, |vector part|
+        tilt = moved[..., 1]
+        np.arctan2(tilt, np.abs(w), out=tilt)
+        tilt *= 2.0
+        over = (moved > self._fall_limits).any(axis=-1)
+        np.maximum(a["maxima"], moved.max(axis=1), out=a["maxima"])
 
         falling = a["fell"]  # updated in place
         crossing = over.any(axis=1)
@@ -536,19 +545,21 @@ class Termination:
                 a["fall_step"][newly] = step
                 a["block_fell"][newly] = over[newly]  # the blocks that made it fall
 
-        lin, ang = v[..., 0:3], v[..., 3:6]
-        slow = (np.sqrt(np.add.reduce(lin * lin, axis=-1)) < s.rest_linear_speed_m_s) & (
-            np.sqrt(np.add.reduce(ang * ang, axis=-1)) < s.rest_angular_speed_rad_s
-        )
-        quiet = slow.all(axis=1)
+        speeds = np.sqrt(np.add.reduce((v * v).reshape(k, self.n, 2, 3), axis=-1))  # (k, n, 2): linear, angular
+        quiet = (speeds < self._rest_limits).all(axis=(1, 2))
         slow_checks = a["slow_checks"]
         if quiet.any():
             run_tilt = a["run_tilt"]
             starting = quiet & (slow_checks == 0)
-            run_tilt[starting] = tilt[starting]
+            if starting.any():
+                run_tilt[starting] = tilt[starting]
             turning = quiet & ~starting & ((tilt - run_tilt) > self.growth_rad).any(axis=1)
-            run_tilt[turning] = tilt[turning]  # still turning: the quiet run starts again here
-            slow_checks[:] = np.where(quiet, np.where(turning, 1, slow_checks + 1), 0)
+            if turning.any():
+                run_tilt[turning] = tilt[turning]  # still turning: the quiet run starts again here
+            slow_checks += 1
+            slow_checks[turning] = 1
+            if not quiet.all():
+                slow_checks[~quiet] = 0
         else:
             slow_checks[:] = 0
 
@@ -582,8 +593,8 @@ class Termination:
         return RolloutOutcomes(
             fell=self.fell.copy(),
             block_fell=self.block_fell.copy(),
-            max_displacement_m=self.max_disp.copy(),
-            max_tilt_deg=np.degrees(self.max_tilt),
+            max_displacement_m=self.maxima[:, 0].copy(),
+            max_tilt_deg=np.degrees(self.maxima[:, 1]),
             sim_time_s=self.end_step * self.dt,
             final_poses=qpos_to_poses(self.final_qpos, self.n) if record_final_poses else None,
         )

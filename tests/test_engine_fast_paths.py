@@ -204,3 +204,30 @@ def test_the_reference_path_reaches_the_backends_the_registry_creates():
             assert module.Termination is ReferenceTermination
             assert pybullet_engine.STEP_BETWEEN_CHECKS_IN_ONE_CALL is False
         assert module.Termination is not ReferenceTermination
+
+
+def test_snapping_is_bit_identical_to_the_pair_by_pair_form():
+    from bench.engine_reference import reference_snap_to_contact
+    from stackcause.plugins.mujoco_engine import snap_to_contact
+
+    rng = np.random.default_rng(4)
+    cases = []
+    for name in ("tower5", "tower10", "mixed", "bridge", "toppling", "offset_top"):
+        tower = load_tower(REPO / "examples" / f"{name}.json")
+        poses = np.repeat(np.asarray(tower.poses, dtype=float)[None], 40, axis=0)
+        poses[:, :, 2] += rng.choice([0.0, 1e-6, -2e-5, 4e-5, 6e-5, 1e-3], size=poses.shape[:2])  # in and out of 50 um
+        poses[:, :, :2] += rng.normal(0.0, 0.004, poses.shape[:2] + (2,))
+        half = np.radians(rng.choice([0.0, 0.01, 0.04, 0.2], size=poses.shape[:2])) / 2
+        poses[:, :, 3:7] = np.stack([np.sin(half), 0 * half, 0 * half, np.cos(half)], axis=-1)
+        cases.append((tower.scene, poses))
+    column20 = parse_tower({"blocks": [{"name": f"b{k}", "size": [0.05] * 3, "mass": 0.1,
+                                        "position": [0.0, 0.0, 0.025 + 0.05 * k]} for k in range(20)]})
+    cases.append((column20.scene, sample_true_states(column20.poses, column20.sizes, SensorNoise.isotropic(0.002), 2,
+                                                     np.arange(30))))
+    snapped = 0
+    for scene, poses in cases:
+        for tilt, gap in ((0.05, 5e-5), (0.0, 5e-5), (0.05, 0.0), (0.5, 2e-3)):
+            new = snap_to_contact(scene, poses, tilt, gap)
+            assert np.array_equal(new, reference_snap_to_contact(scene, poses, tilt, gap))
+            snapped += int((new != poses).any(axis=(1, 2)).sum())
+    assert snapped > 100, "the cases should snap many towers"
