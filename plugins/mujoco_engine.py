@@ -508,9 +508,15 @@ class Termination:
                         **{k: getattr(self, k)[ids] for k in self._MUTABLE}}
 
     def check(self, ids: np.ndarray, check: int, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        """Rollouts ``ids`` at check number ``check``: return the mask of those now finished."""
-        if ids is not self._ids and not (ids.shape == self._ids.shape and np.array_equal(ids, self._ids)):
-            self._select(ids)
+        """Rollouts ``ids`` at check number ``check``: return the mask of those now finished.
+
+        ``ids`` is kept for the next check (not to be changed in place); the batch driver passes the same
+        array until a rollout finishes, then ``ids[~done]``."""
+        if ids is not self._ids:
+            if ids.shape == self._ids.shape and np.array_equal(ids, self._ids):
+                self._ids = ids  # the same rollouts: the next check with this array skips the comparison
+            else:
+                self._select(ids)
         s = self.settings
         a = self._active
         step = self.steps_at(check)
@@ -775,14 +781,19 @@ def _run_batch(
         check = 0
         while ids.size:
             check += 1
-            batch.step(ids, nstep=term.steps_before(check))
+            whole = ids.size == rollouts  # every row of this call still running: slices, not gathers
+            batch.step(None if whole and rollouts == batch.nsim else ids, nstep=term.steps_before(check))
             if fatal_counts is None or fatal_counts.any():
                 bad = (warning[ids][:, _FATAL_IDS, 1] > 0).any(axis=1)
                 if bad.any():
                     first = int(ids[np.argmax(bad)])
                     _fail(int(rows[first]), warning[first], term.steps_at(check))
-            done = term.check(ids, check, qpos[ids], qvel[ids])
-            ids = ids[~done]
+            if whole:
+                done = term.check(ids, check, qpos[:rollouts], qvel[:rollouts])
+            else:
+                done = term.check(ids, check, qpos[ids], qvel[ids])
+            if done.any():
+                ids = ids[~done]
     except _mjbatch.SimulationError as exc:
         where = [int(rows[i]) for i in exc.ids[:5]]
         raise SimulationFailed(f"MuJoCo failed in rollouts {where}: {exc}", rollout=where[0]) from exc
