@@ -417,6 +417,11 @@ def tilt_rad(quat0: np.ndarray, quat: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(np.linalg.norm(v, axis=-1), np.abs(w))
 
 
+# ufunc reductions called directly: the ndarray methods (any, all, max) add a Python layer per call, and a
+# check makes a dozen such calls on small arrays
+_any, _all, _max = np.logical_or.reduce, np.logical_and.reduce, np.maximum.reduce
+
+
 def _steps(seconds: float, timestep_s: float) -> int:
     # the first whole step at or after `seconds`, forgiving float noise in seconds / dt
     return int(math.ceil(seconds / timestep_s - 1e-9))
@@ -539,32 +544,34 @@ class Termination:
         tilt = moved[..., 1]
         np.arctan2(tilt, np.abs(w), out=tilt)
         tilt *= 2.0
-        over = (moved > self._fall_limits).any(axis=-1)
-        np.maximum(a["maxima"], moved.max(axis=1), out=a["maxima"])
+        exceed = moved > self._fall_limits  # (k, n, 2)
+        np.maximum(a["maxima"], _max(moved, axis=1), out=a["maxima"])
 
         falling = a["fell"]  # updated in place
-        crossing = over.any(axis=1)
-        if crossing.any():
+        crossing = _any(exceed.reshape(k, -1), axis=1)
+        over = None  # (k, n): each block over a threshold, when needed
+        if _any(crossing):
+            over = _any(exceed, axis=-1)
             newly = crossing & ~falling
-            if newly.any():
+            if _any(newly):
                 falling[newly] = True
                 a["fall_step"][newly] = step
                 a["block_fell"][newly] = over[newly]  # the blocks that made it fall
 
         speeds = np.sqrt(np.add.reduce((v * v).reshape(k, self.n, 2, 3), axis=-1))  # (k, n, 2): linear, angular
-        quiet = (speeds < self._rest_limits).all(axis=(1, 2))
+        quiet = _all((speeds < self._rest_limits).reshape(k, -1), axis=1)
         slow_checks = a["slow_checks"]
-        if quiet.any():
+        if _any(quiet):
             run_tilt = a["run_tilt"]
             starting = quiet & (slow_checks == 0)
-            if starting.any():
+            if _any(starting):
                 run_tilt[starting] = tilt[starting]
-            turning = quiet & ~starting & ((tilt - run_tilt) > self.growth_rad).any(axis=1)
-            if turning.any():
+            turning = quiet & ~starting & _any((tilt - run_tilt) > self.growth_rad, axis=1)
+            if _any(turning):
                 run_tilt[turning] = tilt[turning]  # still turning: the quiet run starts again here
             slow_checks += 1
             slow_checks[turning] = 1
-            if not quiet.all():
+            if not _all(quiet):
                 slow_checks[~quiet] = 0
         else:
             slow_checks[:] = 0
@@ -575,16 +582,18 @@ class Termination:
             stood = ~falling & (slow_checks >= s.rest_checks)
         else:
             stood = None
-        grace_over = falling & (step >= a["fall_step"] + self.grace_steps) if falling.any() else None
+        grace_over = falling & (step >= a["fall_step"] + self.grace_steps) if _any(falling) else None
         if stood is None and grace_over is None:
             return np.zeros(k, dtype=bool)
         done = stood if grace_over is None else grace_over if stood is None else stood | grace_over
-        if not done.any():
+        if not _any(done):
             return done
         if stood is not None:
             self.end_step[ids[stood]] = step
         if grace_over is not None:
             self.end_step[ids[grace_over]] = a["fall_step"][grace_over]
+            if over is None:
+                over = _any(exceed, axis=-1)
             a["block_fell"][grace_over] |= over[grace_over]  # ... and those the collapse carried
         self.final_qpos[ids[done]] = qpos[done]
         for key in self._MUTABLE:
@@ -792,7 +801,7 @@ def _run_batch(
                 done = term.check(ids, check, qpos[:rollouts], qvel[:rollouts])
             else:
                 done = term.check(ids, check, qpos[ids], qvel[ids])
-            if done.any():
+            if _any(done):
                 ids = ids[~done]
     except _mjbatch.SimulationError as exc:
         where = [int(rows[i]) for i in exc.ids[:5]]
