@@ -422,6 +422,15 @@ def tilt_rad(quat0: np.ndarray, quat: np.ndarray) -> np.ndarray:
 _any, _all, _max = np.logical_or.reduce, np.logical_and.reduce, np.maximum.reduce
 
 
+def _sum3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(a + b) + c: what ``np.add.reduce`` (so ``np.sum`` and ``np.linalg.norm``) gives over an axis of three,
+    as three whole-array operations instead of a reduction whose inner loop is three elements long
+    (tests/test_engine_fast_paths.py checks the order against numpy's)."""
+    out = a + b
+    out += c
+    return out
+
+
 def _steps(seconds: float, timestep_s: float) -> int:
     # the first whole step at or after `seconds`, forgiving float noise in seconds / dt
     return int(math.ceil(seconds / timestep_s - 1e-9))
@@ -466,17 +475,19 @@ class Termination:
         self.grace_steps = _steps(settings.fall_grace_s, timestep_s)
         self.max_tilt_rad = math.radians(settings.fall_tilt_deg)
         self.growth_rad = math.radians(settings.rest_tilt_growth_deg)
-        self._fall_limits = np.array([settings.fall_displacement_m, self.max_tilt_rad])  # against (disp, tilt)
-        self._rest_limits = np.array([settings.rest_linear_speed_m_s, settings.rest_angular_speed_rad_s])
+        self._fall_limits = np.array([[settings.fall_displacement_m], [self.max_tilt_rad]])  # (displacement, tilt)
+        self._rest_limits = np.array([[settings.rest_linear_speed_m_s], [settings.rest_angular_speed_rad_s]])
         q0 = qpos0.reshape(rollouts, n_blocks, 7)
-        # the initial pose's parts, each contiguous: position, w, (x y z), (x y z) permuted for the cross product
+        # the initial pose by component, (R, component, block), contiguous: position, w, (x y z), and (x y z)
+        # permuted for the cross product
+        c0 = np.ascontiguousarray(q0.transpose(0, 2, 1))
         self._initial = {
-            "pos0": np.ascontiguousarray(q0[..., 0:3]),
-            "w0": np.ascontiguousarray(q0[..., 3]),
-            "w0_": np.ascontiguousarray(q0[..., 3:4]),
-            "v0": np.ascontiguousarray(q0[..., 4:7]),
-            "v0_yzx": np.ascontiguousarray(q0[..., 4:7][..., self._YZX]),
-            "v0_zxy": np.ascontiguousarray(q0[..., 4:7][..., self._ZXY]),
+            "pos0": c0[:, 0:3].copy(),
+            "w0": c0[:, 3].copy(),
+            "w0_": c0[:, 3:4].copy(),
+            "v0": c0[:, 4:7].copy(),
+            "v0_yzx": c0[:, 4:7][:, self._YZX].copy(),
+            "v0_zxy": c0[:, 4:7][:, self._ZXY].copy(),
         }
         # every rollout's state; rows of the rollouts being checked are current in self._active
         self.fell = np.zeros(rollouts, dtype=bool)
@@ -526,39 +537,44 @@ class Termination:
         a = self._active
         step = self.steps_at(check)
         k = len(ids)
-        q = qpos.reshape(k, self.n, 7)
-        v = qvel.reshape(k, self.n, 6)
-        # displacement and tilt of every block (tilt: angle of conj(q0) * q, with atan2, see tilt_rad); the
-        # displacement and the rotation's vector part side by side, so one reduction gives both norms
-        w1, v1 = q[..., 3], q[..., 4:7]
-        pair = np.empty((k, self.n, 2, 3))
-        np.subtract(q[..., 0:3], a["pos0"], out=pair[:, :, 0])
-        cross = a["v0_yzx"] * v1[..., self._ZXY]
-        cross -= a["v0_zxy"] * v1[..., self._YZX]
-        vec = a["w0_"] * v1
-        vec -= w1[..., None] * a["v0"]
-        np.subtract(vec, cross, out=pair[:, :, 1])
+        # the state by component, (k, component, block): x y z w qx qy qz, and the six velocities
+        c = np.ascontiguousarray(qpos.reshape(k, self.n, 7).transpose(0, 2, 1))
+        vel = np.ascontiguousarray(qvel.reshape(k, self.n, 6).transpose(0, 2, 1))
+        # displacement and tilt of every block (tilt: the angle of conj(q0) * q, with atan2, as tilt_rad); the
+        # displacement and the rotation's vector part side by side, so that one pass gives both norms
+        w1, v1 = c[:, 3], c[:, 4:7]
+        pair = np.empty((k, 2, 3, self.n))
+        np.subtract(c[:, 0:3], a["pos0"], out=pair[:, 0])
+        vec = pair[:, 1]  # w0 * v1 - w1 * v0 - cross(v0, v1)
+        np.multiply(a["w0_"], v1, out=vec)
+        vec -= w1[:, None] * a["v0"]
+        cross = a["v0_yzx"] * v1[:, self._ZXY]
+        cross -= a["v0_zxy"] * v1[:, self._YZX]
+        vec -= cross
+        dot = a["v0"] * v1
         w = a["w0"] * w1
-        w += np.add.reduce(a["v0"] * v1, axis=-1)
-        moved = np.sqrt(np.add.reduce(pair * pair, axis=-1))  # (k, n, 2): displacement, |vector part|
-        tilt = moved[..., 1]
+        w += _sum3(dot[:, 0], dot[:, 1], dot[:, 2])
+        sq = pair * pair
+        moved = np.sqrt(_sum3(sq[:, :, 0], sq[:, :, 1], sq[:, :, 2]))  # (k, 2, n): displacement, |vector part|
+        tilt = moved[:, 1]
         np.arctan2(tilt, np.abs(w), out=tilt)
         tilt *= 2.0
-        exceed = moved > self._fall_limits  # (k, n, 2)
-        np.maximum(a["maxima"], _max(moved, axis=1), out=a["maxima"])
+        exceed = moved > self._fall_limits  # (k, 2, n)
+        np.maximum(a["maxima"], _max(moved, axis=2), out=a["maxima"])
 
         falling = a["fell"]  # updated in place
         crossing = _any(exceed.reshape(k, -1), axis=1)
         over = None  # (k, n): each block over a threshold, when needed
         if _any(crossing):
-            over = _any(exceed, axis=-1)
+            over = exceed[:, 0] | exceed[:, 1]
             newly = crossing & ~falling
             if _any(newly):
                 falling[newly] = True
                 a["fall_step"][newly] = step
                 a["block_fell"][newly] = over[newly]  # the blocks that made it fall
 
-        speeds = np.sqrt(np.add.reduce((v * v).reshape(k, self.n, 2, 3), axis=-1))  # (k, n, 2): linear, angular
+        vv = vel * vel
+        speeds = np.sqrt(_sum3(vv[:, 0::3], vv[:, 1::3], vv[:, 2::3]))  # (k, 2, n): linear, angular
         quiet = _all((speeds < self._rest_limits).reshape(k, -1), axis=1)
         slow_checks = a["slow_checks"]
         if _any(quiet):
@@ -593,7 +609,7 @@ class Termination:
         if grace_over is not None:
             self.end_step[ids[grace_over]] = a["fall_step"][grace_over]
             if over is None:
-                over = _any(exceed, axis=-1)
+                over = exceed[:, 0] | exceed[:, 1]
             a["block_fell"][grace_over] |= over[grace_over]  # ... and those the collapse carried
         self.final_qpos[ids[done]] = qpos[done]
         for key in self._MUTABLE:

@@ -231,3 +231,16 @@ def test_snapping_is_bit_identical_to_the_pair_by_pair_form():
             assert np.array_equal(new, reference_snap_to_contact(scene, poses, tilt, gap))
             snapped += int((new != poses).any(axis=(1, 2)).sum())
     assert snapped > 100, "the cases should snap many towers"
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (1, 20, 3), (25, 5, 3), (1024, 20, 3)])
+def test_numpys_sum_over_three_is_the_left_to_right_sum_the_lean_check_uses(shape):
+    """The lean check writes norms and dot products as (a + b) + c (mujoco_engine._sum3); the former check
+    used np.linalg.norm / np.sum over an axis of three. Equal only while numpy sums such an axis left to right:
+    this pins it, on magnitudes from 1e-9 to 1e3 and both signs, for the shapes the engine sees."""
+    from stackcause.plugins.mujoco_engine import _sum3
+
+    rng = np.random.default_rng(shape[0])
+    x = rng.normal(size=shape) * 10.0 ** rng.integers(-9, 4, size=shape)
+    assert np.array_equal(np.sum(x, axis=-1), _sum3(x[..., 0], x[..., 1], x[..., 2]))
+    assert np.array_equal(np.linalg.norm(x, axis=-1), np.sqrt(_sum3(*(x[..., i] * x[..., i] for i in range(3)))))
