@@ -1,7 +1,7 @@
 """Per-rollout engine cost: the lean per-check code against the former code and the pre-issue-11 defaults.
 
     python -m bench.bench_engines [--seed 0] [--repeats 3] [--engines mujoco,pybullet]
-                                  [--rollouts 200] [--pybullet-rollouts 20] [--quick] [--out FILE]
+                                  [--rollouts 200] [--pybullet-rollouts 10] [--quick] [--out FILE]
 
 For examples/tower5.json, a 5-cube staircase 4 mm inside its limit and an aligned 20-cube column, under
 2 mm sensor noise (``--seed`` draws it), each engine runs the same rollouts in jobs of 25 (as a worker
@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--engines", default="mujoco,pybullet")
     parser.add_argument("--rollouts", type=int, default=200, help="MuJoCo rollouts per tower and arm")
-    parser.add_argument("--pybullet-rollouts", type=int, default=20, help="PyBullet rollouts per tower and arm")
+    parser.add_argument("--pybullet-rollouts", type=int, default=10, help="PyBullet rollouts per tower and arm")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=None)
     args, _ = parser.parse_known_args(argv)

@@ -475,19 +475,18 @@ class Termination:
         self.grace_steps = _steps(settings.fall_grace_s, timestep_s)
         self.max_tilt_rad = math.radians(settings.fall_tilt_deg)
         self.growth_rad = math.radians(settings.rest_tilt_growth_deg)
-        self._fall_limits = np.array([[settings.fall_displacement_m], [self.max_tilt_rad]])  # (displacement, tilt)
-        self._rest_limits = np.array([[settings.rest_linear_speed_m_s], [settings.rest_angular_speed_rad_s]])
+        self._fall_limits = np.array([settings.fall_displacement_m, self.max_tilt_rad])[:, None, None]
+        self._rest_limits = np.array([settings.rest_linear_speed_m_s, settings.rest_angular_speed_rad_s])[:, None, None]
         q0 = qpos0.reshape(rollouts, n_blocks, 7)
-        # the initial pose by component, (R, component, block), contiguous: position, w, (x y z), and (x y z)
-        # permuted for the cross product
-        c0 = np.ascontiguousarray(q0.transpose(0, 2, 1))
+        # the initial pose by component, (component, R, block), each contiguous: position, w, (x y z), and
+        # (x y z) permuted for the cross product
+        c0 = np.ascontiguousarray(q0.transpose(2, 0, 1))
         self._initial = {
-            "pos0": c0[:, 0:3].copy(),
-            "w0": c0[:, 3].copy(),
-            "w0_": c0[:, 3:4].copy(),
-            "v0": c0[:, 4:7].copy(),
-            "v0_yzx": c0[:, 4:7][:, self._YZX].copy(),
-            "v0_zxy": c0[:, 4:7][:, self._ZXY].copy(),
+            "pos0": c0[0:3].copy(),
+            "w0": c0[3:4].copy(),
+            "v0": c0[4:7].copy(),
+            "v0_yzx": c0[4:7][self._YZX].copy(),
+            "v0_zxy": c0[4:7][self._ZXY].copy(),
         }
         # every rollout's state; rows of the rollouts being checked are current in self._active
         self.fell = np.zeros(rollouts, dtype=bool)
@@ -499,8 +498,8 @@ class Termination:
         self.maxima = np.zeros((rollouts, 2))  # largest displacement and tilt so far
         self.final_qpos = qpos0.copy()
         self._ids = np.arange(rollouts)
-        self._active = {**{k: v.copy() for k, v in self._initial.items()},
-                        **{k: getattr(self, k).copy() for k in self._MUTABLE}}
+        self._pose0 = self._initial  # the initial poses of the rollouts being checked (rollout axis 1)
+        self._active = {k: getattr(self, k).copy() for k in self._MUTABLE}  # their state (rollout axis 0)
 
     def steps_at(self, check: int) -> int:
         """Steps from the start to check number ``check`` (1-based)."""
@@ -520,8 +519,8 @@ class Termination:
         """Make ``ids`` the rollouts being checked (the loop driver checks one rollout at a time)."""
         self._store()
         self._ids = np.array(ids, copy=True)
-        self._active = {**{k: v[ids] for k, v in self._initial.items()},
-                        **{k: getattr(self, k)[ids] for k in self._MUTABLE}}
+        self._pose0 = {k: v[:, ids] for k, v in self._initial.items()}
+        self._active = {k: getattr(self, k)[ids] for k in self._MUTABLE}
 
     def check(self, ids: np.ndarray, check: int, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """Rollouts ``ids`` at check number ``check``: return the mask of those now finished.
@@ -534,39 +533,39 @@ class Termination:
             else:
                 self._select(ids)
         s = self.settings
-        a = self._active
+        a, p0 = self._active, self._pose0
         step = self.steps_at(check)
         k = len(ids)
-        # the state by component, (k, component, block): x y z w qx qy qz, and the six velocities
-        c = np.ascontiguousarray(qpos.reshape(k, self.n, 7).transpose(0, 2, 1))
-        vel = np.ascontiguousarray(qvel.reshape(k, self.n, 6).transpose(0, 2, 1))
+        # the state by component, (component, k, block), so that every operation runs over whole contiguous
+        # blocks: x y z w qx qy qz, and the six velocities
+        c = np.ascontiguousarray(qpos.reshape(k, self.n, 7).transpose(2, 0, 1))
+        vel = np.ascontiguousarray(qvel.reshape(k, self.n, 6).transpose(2, 0, 1))
         # displacement and tilt of every block (tilt: the angle of conj(q0) * q, with atan2, as tilt_rad); the
         # displacement and the rotation's vector part side by side, so that one pass gives both norms
-        w1, v1 = c[:, 3], c[:, 4:7]
-        pair = np.empty((k, 2, 3, self.n))
-        np.subtract(c[:, 0:3], a["pos0"], out=pair[:, 0])
-        vec = pair[:, 1]  # w0 * v1 - w1 * v0 - cross(v0, v1)
-        np.multiply(a["w0_"], v1, out=vec)
-        vec -= w1[:, None] * a["v0"]
-        cross = a["v0_yzx"] * v1[:, self._ZXY]
-        cross -= a["v0_zxy"] * v1[:, self._YZX]
+        w1, v1 = c[3], c[4:7]
+        pair = np.empty((2, 3, k, self.n))
+        np.subtract(c[0:3], p0["pos0"], out=pair[0])
+        vec = pair[1]  # w0 * v1 - w1 * v0 - cross(v0, v1)
+        np.multiply(p0["w0"], v1, out=vec)
+        vec -= w1 * p0["v0"]
+        cross = p0["v0_yzx"] * v1[self._ZXY]
+        cross -= p0["v0_zxy"] * v1[self._YZX]
         vec -= cross
-        dot = a["v0"] * v1
-        w = a["w0"] * w1
-        w += _sum3(dot[:, 0], dot[:, 1], dot[:, 2])
+        dot = p0["v0"] * v1
+        w = p0["w0"][0] * w1
+        w += _sum3(dot[0], dot[1], dot[2])
         sq = pair * pair
-        moved = np.sqrt(_sum3(sq[:, :, 0], sq[:, :, 1], sq[:, :, 2]))  # (k, 2, n): displacement, |vector part|
-        tilt = moved[:, 1]
+        moved = np.sqrt(_sum3(sq[:, 0], sq[:, 1], sq[:, 2]))  # (2, k, n): displacement, |vector part|
+        tilt = moved[1]
         np.arctan2(tilt, np.abs(w), out=tilt)
         tilt *= 2.0
-        exceed = moved > self._fall_limits  # (k, 2, n)
-        np.maximum(a["maxima"], _max(moved, axis=2), out=a["maxima"])
+        exceed = moved > self._fall_limits
+        over = exceed[0] | exceed[1]  # (k, n): each block over a threshold
+        np.maximum(a["maxima"], _max(moved, axis=2).T, out=a["maxima"])
 
         falling = a["fell"]  # updated in place
-        crossing = _any(exceed.reshape(k, -1), axis=1)
-        over = None  # (k, n): each block over a threshold, when needed
+        crossing = _any(over, axis=1)
         if _any(crossing):
-            over = exceed[:, 0] | exceed[:, 1]
             newly = crossing & ~falling
             if _any(newly):
                 falling[newly] = True
@@ -574,8 +573,9 @@ class Termination:
                 a["block_fell"][newly] = over[newly]  # the blocks that made it fall
 
         vv = vel * vel
-        speeds = np.sqrt(_sum3(vv[:, 0::3], vv[:, 1::3], vv[:, 2::3]))  # (k, 2, n): linear, angular
-        quiet = _all((speeds < self._rest_limits).reshape(k, -1), axis=1)
+        speeds = np.sqrt(_sum3(vv[0::3], vv[1::3], vv[2::3]))  # (2, k, n): linear, angular
+        slow = speeds < self._rest_limits
+        quiet = _all(slow[0] & slow[1], axis=1)
         slow_checks = a["slow_checks"]
         if _any(quiet):
             run_tilt = a["run_tilt"]
@@ -608,8 +608,6 @@ class Termination:
             self.end_step[ids[stood]] = step
         if grace_over is not None:
             self.end_step[ids[grace_over]] = a["fall_step"][grace_over]
-            if over is None:
-                over = exceed[:, 0] | exceed[:, 1]
             a["block_fell"][grace_over] |= over[grace_over]  # ... and those the collapse carried
         self.final_qpos[ids[done]] = qpos[done]
         for key in self._MUTABLE:
@@ -617,6 +615,7 @@ class Termination:
         keep = ~done
         self._ids = ids[keep]
         self._active = {key: value[keep] for key, value in a.items()}
+        self._pose0 = {key: value[:, keep] for key, value in p0.items()}
         return done
 
     def outcomes(self, record_final_poses: bool) -> RolloutOutcomes:
@@ -804,10 +803,11 @@ def _run_batch(
         batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         qpos[:rollouts] = qpos0
         check = 0
+        all_rows = rollouts == batch.nsim  # the batch has no rows beyond this call's
         while ids.size:
             check += 1
             whole = ids.size == rollouts  # every row of this call still running: slices, not gathers
-            batch.step(None if whole and rollouts == batch.nsim else ids, nstep=term.steps_before(check))
+            batch.step(None if whole and all_rows else ids, nstep=term.steps_before(check))
             if fatal_counts is None or fatal_counts.any():
                 bad = (warning[ids][:, _FATAL_IDS, 1] > 0).any(axis=1)
                 if bad.any():
