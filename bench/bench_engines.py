@@ -2,6 +2,7 @@
 
     python -m bench.bench_engines [--seed 0] [--repeats 3] [--engines mujoco,pybullet]
                                   [--rollouts 200] [--pybullet-rollouts 10] [--quick] [--out FILE]
+                                  [--pybullet-residuals 1e-7 1e-6 1e-5]
 
 For examples/tower5.json, a 5-cube staircase 4 mm inside its limit and an aligned 20-cube column, under
 2 mm sensor noise (``--seed`` draws it), each engine runs the same rollouts in jobs of 25 (as a worker
@@ -17,13 +18,15 @@ the per-round ratios are quoted):
 Cost is CPU seconds per rollout; ``old/new`` > 1 means the new code is cheaper, ``pre-11/new`` >= 1 means
 the correct settings cost no more than the old ones did. ``new`` and ``old code`` must give bit-identical
 outcomes (checked, every field). A last pass splits ``new``'s time into the engine's stepping calls (C) and
-everything else (Python and numpy: the checks, snapping, building worlds).
+everything else (Python and numpy: the checks, snapping, building worlds). ``--pybullet-residuals``
+also times one PyBullet step at other solver residual thresholds (what the solver's work costs).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 from pathlib import Path
@@ -139,6 +142,34 @@ def bench_engine(engine: str, rollouts: int, repeats: int, seed: int) -> dict:
     return results
 
 
+def pybullet_step_cost(thresholds: list[float], steps: int = 400, repeats: int = 3) -> dict:
+    """CPU microseconds per PyBullet step of the resting tower5 and staircase at the default settings but
+    the solver's residual threshold (Bullet stops iterating below it, so it, not the iteration cap, sets
+    the solver's work), best of ``repeats``; information for docs/engines-pybullet.md, not a default."""
+    import pybullet as pb
+
+    from stackcause.plugins.pybullet_engine import EngineSettings, RolloutPlan, build_world
+
+    client = pb.connect(pb.DIRECT)
+    out: dict = {}
+    try:
+        for label, tower in list(towers().items())[:2]:
+            plan, pose = RolloutPlan.for_scene(tower.scene), np.asarray(tower.poses, dtype=float)
+            for threshold in thresholds:
+                best = math.inf
+                for _ in range(repeats):
+                    build_world(client, plan, pose, EngineSettings(solver_residual_threshold=threshold))
+                    t0 = time.process_time()
+                    for _ in range(steps):
+                        pb.stepSimulation(physicsClientId=client)
+                    best = min(best, (time.process_time() - t0) / steps)
+                out[f"{label}/{threshold:g}"] = 1e6 * best
+                print(f"pybullet  {label:15s} residual threshold {threshold:g}: {1e6 * best:6.1f} us per step", flush=True)
+    finally:
+        pb.disconnect(physicsClientId=client)
+    return out
+
+
 class _nothing:
     def __enter__(self):
         return self
@@ -154,6 +185,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--engines", default="mujoco,pybullet")
     parser.add_argument("--rollouts", type=int, default=200, help="MuJoCo rollouts per tower and arm")
     parser.add_argument("--pybullet-rollouts", type=int, default=10, help="PyBullet rollouts per tower and arm")
+    parser.add_argument("--pybullet-residuals", type=float, nargs="*", default=None,
+                        help="also time a PyBullet step at these solver residual thresholds (e.g. 1e-7 1e-6 1e-5)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=None)
     args, _ = parser.parse_known_args(argv)
@@ -163,9 +196,11 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'engine':9s} {'tower':15s} {'new':>8s} {'old code':>8s} {'pre-11':>8s} {'old/new':>8s} {'pre/new':>8s}"
           f" {'identical':>9s} {'stepping':>8s} {'P(fell)':>6s}")
     results = {"seed": args.seed, "repeats": args.repeats}
-    for engine in args.engines.split(","):
+    for engine in [e for e in args.engines.split(",") if e]:
         n = args.rollouts if engine == "mujoco" else args.pybullet_rollouts
         results[engine] = bench_engine(engine, n, args.repeats, args.seed)
+    if args.pybullet_residuals:
+        results["pybullet_step_us"] = pybullet_step_cost(args.pybullet_residuals)
     if args.out:
         args.out.write_text(json.dumps(results, indent=1))
     return results
