@@ -145,7 +145,8 @@ def bench_engine(engine: str, rollouts: int, repeats: int, seed: int) -> dict:
 def pybullet_step_cost(thresholds: list[float], steps: int = 400, repeats: int = 3) -> dict:
     """CPU microseconds per PyBullet step of the resting tower5 and staircase at the default settings but
     the solver's residual threshold (Bullet stops iterating below it, so it, not the iteration cap, sets
-    the solver's work), best of ``repeats``; information for docs/engines-pybullet.md, not a default."""
+    the solver's work), and at 1 and 50 iterations (the default cap is 150), best of ``repeats``;
+    information for docs/engines-pybullet.md, not a default."""
     import pybullet as pb
 
     from stackcause.plugins.pybullet_engine import EngineSettings, RolloutPlan, build_world
@@ -155,16 +156,18 @@ def pybullet_step_cost(thresholds: list[float], steps: int = 400, repeats: int =
     try:
         for label, tower in list(towers().items())[:2]:
             plan, pose = RolloutPlan.for_scene(tower.scene), np.asarray(tower.poses, dtype=float)
-            for threshold in thresholds:
+            variants = [(f"residual threshold {t:g}", {"solver_residual_threshold": t}) for t in thresholds]
+            variants += [(f"{i} iterations", {"solver_iterations": i}) for i in (1, 50)]
+            for name, options in variants:
                 best = math.inf
                 for _ in range(repeats):
-                    build_world(client, plan, pose, EngineSettings(solver_residual_threshold=threshold))
+                    build_world(client, plan, pose, EngineSettings(**options))
                     t0 = time.process_time()
                     for _ in range(steps):
                         pb.stepSimulation(physicsClientId=client)
                     best = min(best, (time.process_time() - t0) / steps)
-                out[f"{label}/{threshold:g}"] = 1e6 * best
-                print(f"pybullet  {label:15s} residual threshold {threshold:g}: {1e6 * best:6.1f} us per step", flush=True)
+                out[f"{label}/{name}"] = 1e6 * best
+                print(f"pybullet  {label:15s} {name}: {1e6 * best:6.1f} us per step", flush=True)
     finally:
         pb.disconnect(physicsClientId=client)
     return out
