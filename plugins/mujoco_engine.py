@@ -378,15 +378,17 @@ def snap_to_contact(scene: Scene, poses: np.ndarray, tilt_deg: float, gap_m: flo
     from any support than ``gap_m`` are left where they are."""
     sizes = np.array([b.size_m for b in scene.bodies], dtype=float)
     out = poses.copy()
+    laid = False
     if tilt_deg > 0:
         flat, angle = lay_flat(poses[..., 3:7])
         small = (angle > 0) & (angle < math.radians(tilt_deg))
         if small.any():
             out[..., 3:7] = np.where(small[..., None], flat, poses[..., 3:7])
+            laid = True
     if gap_m <= 0:
         return out
     hz = half_height(sizes[None], out[..., 3:7])  # (R, n)
-    hz_seen = half_height(sizes[None], poses[..., 3:7])
+    hz_seen = half_height(sizes[None], poses[..., 3:7]) if laid else hz  # the same orientations if none was laid flat
     axes = footprint_axes(sizes[None], out[..., 3:7])
     top = np.zeros(hz.shape)  # after snapping
     overlap = pairwise_overlap_depth(out[..., :2], axes) > OVERLAP_EPS_M  # every pair in one call
