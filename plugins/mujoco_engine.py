@@ -449,15 +449,17 @@ class Termination:
     j and says which of them are now finished. After a fall a rollout runs on to
     the first check at least ``fall_grace_s`` later, even past ``horizon_s``.
 
-    Cost. A check runs at every 10 ms step, so it is written for few numpy calls:
-    the state of the rollouts being checked is held compacted in the order of
-    their ids (gathered once, not at every check; rows leave it when they
-    finish), the initial orientation's parts are split once, the cross product
-    is two products of permuted components, and work that cannot change
-    anything at this check is skipped (no fall bookkeeping without a crossing,
-    no quiet-run bookkeeping while no rollout is quiet, no standing test before
-    ``settle_time_s``). Every quantity is computed with the same floating-point
-    operations in the same order as the plain form (bench/engine_reference.py,
+    Cost. A check runs after every 10 ms step, so it is written for few numpy
+    calls over contiguous memory: the state is transposed once per check to
+    (component, rollout, block), sums of three are ``(a + b) + c`` (numpy's own
+    order over such an axis), the initial pose's components and the cross
+    product's permutations are split once per call, the state of the rollouts
+    being checked is held compacted in the order of their ids (rewritten only
+    when one finishes), and work that cannot change anything at this check is
+    skipped (no fall bookkeeping without a crossing, no quiet-run bookkeeping
+    while no rollout is quiet, no standing test before ``settle_time_s``).
+    Every quantity is computed with the same floating-point operations in the
+    same order as the plain form (bench/engine_reference.py,
     ``ReferenceTermination``), so outcomes are bit for bit the same
     (tests/test_engine_fast_paths.py).
     """
