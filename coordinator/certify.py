@@ -62,6 +62,42 @@ def certify(job: RolloutJob, bound: float = CERTIFY_BOUND, falls: bool = True) -
     return verdict, out
 
 
+def certify_jobs(jobs: list[RolloutJob], bound: float = CERTIFY_BOUND,
+                 falls: bool = True) -> list[tuple[np.ndarray, RolloutOutcomes]]:
+    """:func:`certify` of each of ``jobs``, the jobs of one scene judged in one oracle call (a step's jobs usually
+    share their scene: one call instead of one per job). The oracle judges each state on its own, so the verdicts
+    are those of job by job. Jobs that record final poses are not certified."""
+    out: list[tuple[np.ndarray, RolloutOutcomes] | None] = [None] * len(jobs)
+    groups: dict[Any, list[int]] = {}
+    for i, job in enumerate(jobs):
+        if job.settings.record_final_poses:  # final poses cannot be certified
+            out[i] = (np.full(job.rollouts, -1, dtype=np.int8),
+                      RolloutOutcomes.empty(job.rollouts, job.scene.n_blocks, with_poses=True))
+        elif job.parameters is not None:
+            out[i] = certify(job, bound, falls)
+        else:
+            groups.setdefault(job.scene, []).append(i)
+    for members in groups.values():
+        if len(members) == 1:
+            out[members[0]] = certify(jobs[members[0]], bound, falls)
+            continue
+        first = jobs[members[0]]
+        whole = dataclasses.replace(first, poses=np.concatenate([jobs[i].poses for i in members]))
+        verdict, certified = certify(whole, bound, falls)
+        lo = 0
+        for i in members:
+            hi = lo + jobs[i].rollouts
+            out[i] = (verdict[lo:hi], _rows(certified, lo, hi))
+            lo = hi
+    return out  # type: ignore[return-value]
+
+
+def _rows(outcomes: RolloutOutcomes, lo: int, hi: int) -> RolloutOutcomes:
+    return RolloutOutcomes(fell=outcomes.fell[lo:hi].copy(), block_fell=outcomes.block_fell[lo:hi].copy(),
+                           max_displacement_m=outcomes.max_displacement_m[lo:hi].copy(),
+                           max_tilt_deg=outcomes.max_tilt_deg[lo:hi].copy(), sim_time_s=outcomes.sim_time_s[lo:hi].copy())
+
+
 @dataclasses.dataclass
 class _Split:
     job: RolloutJob  # the plan's job
@@ -117,12 +153,7 @@ class CertifyingPlan:
             out.answer["rollouts_simulated"] = self.simulated  # outcomes that were simulated, not certified
             out.answer["rollouts_certified"] = self.certified
             return out
-        for job in step.jobs:
-            if job.settings.record_final_poses:  # final poses cannot be certified
-                verdict = np.full(job.rollouts, -1, dtype=np.int8)
-                certified = RolloutOutcomes.empty(job.rollouts, job.scene.n_blocks, with_poses=True)
-            else:
-                verdict, certified = certify(job, self.bound, self.falls)
+        for job, (verdict, certified) in zip(step.jobs, certify_jobs(step.jobs, self.bound, self.falls)):
             rows = np.flatnonzero(verdict < 0)
             self.certified += job.rollouts - rows.size
             self.simulated += rows.size

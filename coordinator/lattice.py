@@ -76,3 +76,23 @@ def in_shadow(hull: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
     if _cross(dr, dl) == 0:  # one direction: a ray, not a line
         out &= v @ dr > 0
     return out
+
+
+def in_any_shadow(hull: np.ndarray, cs: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Points x in the shadow (:func:`in_shadow`) of any of the points ``cs`` (m, 2) at once: the union of the
+    per-point shadows, exactly (integer arithmetic)."""
+    x = np.asarray(x, dtype=np.int64).reshape(-1, 2)
+    cs = np.asarray(cs, dtype=np.int64).reshape(-1, 2)
+    if not len(cs) or not len(x) or not len(hull):
+        return np.zeros(len(x), dtype=bool)
+    d = cs[:, None, :] - hull[None, :, :]  # (F, H, 2): directions from the hull's vertices through each c
+    cr = _cross(d[:, :, None, :], d[:, None, :, :])  # (F, H, H)
+    right, left = np.all(cr >= 0, axis=2), np.all(cr <= 0, axis=2)  # (F, H)
+    ok = right.any(axis=1) & left.any(axis=1)
+    f = np.arange(len(cs))
+    dr, dl = d[f, np.argmax(right, axis=1)], d[f, np.argmax(left, axis=1)]  # the first such direction, as in_shadow
+    v = x[None, :, :] - cs[:, None, :]  # (F, U, 2)
+    out = (_cross(dr[:, None, :], v) >= 0) & (_cross(v, dl[:, None, :]) >= 0) & np.any(v != 0, axis=2)
+    ray = _cross(dr, dl) == 0  # one direction: a ray, not a line
+    out &= ~ray[:, None] | (np.sum(v * dr[:, None, :], axis=2) > 0)
+    return (out & ok[:, None]).any(axis=0)

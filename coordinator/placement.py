@@ -62,7 +62,7 @@ from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_block
 
 from .evidence import GivenStanding, StandingEvidence
-from .lattice import in_hull, in_shadow, lattice_hull
+from .lattice import in_any_shadow, in_hull, lattice_hull
 from .plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
 from .requests import (
     MAX_SEED,
@@ -408,10 +408,9 @@ class PlacementPlan:
         new[:, 0, 3:7] = geometry.apply_yaw(q, wa[:, 2])
         size = np.array(self.request.block.size_m)
         axes = geometry.footprint_axes(size[None], new[:, 0, 3:7])
-        floor = np.zeros(len(idx))
-        for j in range(base.shape[1]):
-            depth = geometry.footprint_overlap_depth(new[:, 0, :2], axes, base[:, j, :2], self._tower_axes[idx, j])
-            floor = np.where(depth > geometry.OVERLAP_EPS_M, np.maximum(floor, self._tower_tops[idx, j]), floor)
+        # the new block against every block of its sample's tower in one call (the same values as pair by pair)
+        depth = geometry.footprint_overlap_depth(new[:, :, :2], axes[:, None], base[:, :, :2], self._tower_axes[idx])
+        floor = np.max(np.where(depth > geometry.OVERLAP_EPS_M, self._tower_tops[idx], 0.0), axis=1, initial=0.0)
         new[:, 0, 2] = floor + geometry.half_height(size[None], new[:, 0, 3:7])
         return np.concatenate([base, new], axis=1)
 
@@ -603,13 +602,8 @@ class PlacementPlan:
                 inside = in_hull(hull, self._lattice[unknown])
                 self._known_mat[unknown[inside], k] = 1
                 rest = unknown[~inside]
-                for c in fell:
-                    if not len(rest):
-                        break
-                    at = self._lattice[c]
-                    beyond = in_shadow(hull, at, self._lattice[rest])
-                    self._known_mat[rest[beyond], k] = 0
-                    rest = rest[~beyond]
+                if len(fell) and len(rest):  # beyond any fall, as seen from the stood hull
+                    self._known_mat[rest[in_any_shadow(hull, self._lattice[fell], self._lattice[rest])], k] = 0
         self._dirty.clear()
 
     def _probes(self) -> list[tuple[int, int, int]]:

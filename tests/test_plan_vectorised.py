@@ -1,0 +1,93 @@
+"""The plans' vectorised pieces give exactly what the forms they replaced gave (issue 15, point 2).
+
+Each keeps the old per-item form as the reference: the union of shadows against the shadow loop, the new
+block's drop height against the block-by-block maximum, a step's jobs certified in one oracle call against
+job by job."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import random
+
+import numpy as np
+
+from stackcause import geometry
+from stackcause.coordinator.certify import certify, certify_jobs
+from stackcause.coordinator.lattice import in_any_shadow, in_hull, in_shadow, lattice_hull
+from stackcause.coordinator.placement import PlacementPlan, parse_placement
+from stackcause.coordinator.plans import RolloutJob
+from stackcause.coordinator.requests import Limits
+from stackcause.noise import SensorNoise, sample_true_states
+from stackcause.physics import SimSettings
+
+from .towers import column
+
+
+def test_union_of_shadows_equals_the_shadow_loop():
+    rng = random.Random(3)
+    grid = np.array([[i, j] for j in range(9) for i in range(9)])
+    tried = 0
+    for _ in range(400):
+        stood = grid[rng.sample(range(len(grid)), rng.randint(1, 6))]
+        hull = lattice_hull(stood)
+        outside = grid[~in_hull(hull, grid)]
+        if not len(outside):
+            continue
+        fell = outside[rng.sample(range(len(outside)), min(len(outside), rng.randint(1, 5)))]
+        x = grid[rng.sample(range(len(grid)), 30)]
+        expected = np.zeros(len(x), dtype=bool)
+        for c in fell:
+            expected |= in_shadow(hull, c, x)
+        assert np.array_equal(in_any_shadow(hull, fell, x), expected)
+        tried += int(expected.any())
+    assert tried > 50  # shadows were found, not only empty ones
+
+
+def _drop_height_pair_by_pair(plan: PlacementPlan, segments) -> np.ndarray:
+    """The new block's height as the plan computed it before: block by block of the sampled tower."""
+    poses = plan._poses(segments)
+    idx = np.concatenate([np.arange(lo, hi) for _, lo, hi in segments])
+    new = poses[:, -1]
+    size = np.array(plan.request.block.size_m)
+    axes = geometry.footprint_axes(size[None], new[:, 3:7])
+    floor = np.zeros(len(idx))
+    base = poses[:, :-1]
+    for j in range(base.shape[1]):
+        depth = geometry.footprint_overlap_depth(new[:, :2], axes, base[:, j, :2], plan._tower_axes[idx, j])
+        floor = np.where(depth > geometry.OVERLAP_EPS_M, np.maximum(floor, plan._tower_tops[idx, j]), floor)
+    return floor + geometry.half_height(size[None], new[:, 3:7])
+
+
+def test_new_block_drop_height_equals_the_block_by_block_maximum(examples_dir):
+    for tower_file, grid in (("tower5.json", 11), ("bridge.json", 7)):
+        req = parse_placement({"tower": json.loads((examples_dir / tower_file).read_text()),
+                               "block": json.loads((examples_dir / "block.json").read_text()),
+                               "grid": grid, "samples_per_candidate": 40, "seed": 5,
+                               "sensor_noise": {"sigma_x_m": 0.004, "sigma_y_m": 0.004},
+                               "actuation_noise": {"sigma_x_m": 0.006, "sigma_y_m": 0.006}}, Limits())
+        plan = PlacementPlan(req)
+        segments = [(c, 0, 40) for c in range(0, len(plan.grid), 3)]
+        poses = plan._poses(segments)
+        assert np.array_equal(poses[:, -1, 2], _drop_height_pair_by_pair(plan, segments))
+
+
+def test_a_steps_jobs_certified_in_one_call_equal_job_by_job():
+    towers = [column([0, 0.01, 0.018, 0.012, 0.0]), column([0, 0.02, 0.04]), column([0.0] * 6)]
+    for k, tower in enumerate(towers):
+        poses = sample_true_states(tower.poses, tower.sizes, SensorNoise.isotropic(0.006, 0.05), k, np.arange(90))
+        jobs = [RolloutJob(i, tower.scene, poses[lo:lo + size], SimSettings())
+                for i, (lo, size) in enumerate([(0, 25), (25, 1), (26, 40), (66, 24)])]
+        jobs.append(dataclasses.replace(jobs[0], key=9, settings=SimSettings(record_final_poses=True)))
+        for falls in (True, False):
+            together = certify_jobs(jobs, falls=falls)
+            for job, (verdict, outcomes) in zip(jobs, together):
+                if job.settings.record_final_poses:
+                    assert (verdict == -1).all()
+                    continue
+                v, o = certify(job, falls=falls)
+                assert np.array_equal(verdict, v)
+                for f in ("fell", "block_fell", "max_displacement_m", "max_tilt_deg"):
+                    assert np.array_equal(getattr(outcomes, f), getattr(o, f)), f
+                assert np.array_equal(np.isnan(outcomes.sim_time_s), np.isnan(o.sim_time_s))
+        assert any((v >= 0).any() for v, _ in together)  # something was certified
