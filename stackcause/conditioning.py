@@ -241,11 +241,12 @@ def condition_observation(tower: Tower, tolerances: Tolerances | None = None, *,
                 break
         # Re-seat on the highest top face under the footprint among the blocks below.
         carriers: list[tuple[int, float]] = []
+        # i against every block listed before it in one call (the same values as pair by pair)
+        depths = geometry.footprint_overlap_depth(poses[i, :2], axes[i], poses[:i, :2], axes[:i]) if i else ()
         for j in range(i):
             if beside[i, j]:
                 continue  # a neighbour on the same level cannot carry i
-            depth = float(geometry.footprint_overlap_depth(poses[i, :2], axes[i], poses[j, :2], axes[j]))
-            if depth > geometry.OVERLAP_EPS_M:
+            if float(depths[j]) > geometry.OVERLAP_EPS_M:
                 carriers.append((j, float(seated_top[j])))
         base = max((top for _, top in carriers), default=0.0)
         resting = [j for j, top in carriers if top >= base - NUMERICAL_EPS_M]

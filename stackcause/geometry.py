@@ -228,7 +228,46 @@ def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
                with_direction: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Shallowest separating-axis overlap of footprints 1 and 2 (batched, like
     :func:`footprint_overlap_depth`), and the unit xy direction ``(..., 2)`` that
-    moves footprint 1 out of footprint 2 by that much (None without ``with_direction``)."""
+    moves footprint 1 out of footprint 2 by that much (None without ``with_direction``).
+
+    Written out in x and y components (a sum over two components is their one addition, a norm the root of
+    it), so the values are those of the vector form, with a fraction of its numpy calls: this runs once per
+    pair of blocks on every request and every sampled batch."""
+    c1 = np.asarray(c1, dtype=float)
+    c2 = np.asarray(c2, dtype=float)
+    a1 = np.asarray(a1, dtype=float)
+    a2 = np.asarray(a2, dtype=float)
+    dx, dy = c1[..., 0] - c2[..., 0], c1[..., 1] - c2[..., 1]
+    p0x, p0y, p1x, p1y = a1[..., 0, 0], a1[..., 0, 1], a1[..., 1, 0], a1[..., 1, 1]
+    q0x, q0y, q1x, q1y = a2[..., 0, 0], a2[..., 0, 1], a2[..., 1, 0], a2[..., 1, 1]
+    shape = np.broadcast_shapes(dx.shape, p0x.shape, q0x.shape)
+    depth = np.full(shape, np.inf)
+    ux_best = np.ones(shape) if with_direction else None
+    uy_best = np.zeros(shape) if with_direction else None
+    for ax, ay in ((p0x, p0y), (p1x, p1y), (q0x, q0y), (q1x, q1y)):
+        norm = np.sqrt(ax * ax + ay * ay)
+        safe = np.where(norm > 0, norm, 1.0)
+        ux, uy = ax / safe, ay / safe
+        r1 = np.abs(p0x * ux + p0y * uy) + np.abs(p1x * ux + p1y * uy)
+        r2 = np.abs(q0x * ux + q0y * uy) + np.abs(q1x * ux + q1y * uy)
+        along = dx * ux + dy * uy
+        overlap = r1 + r2 - np.abs(along)
+        if not with_direction:
+            depth = np.minimum(depth, overlap)
+            continue
+        better = (overlap < depth) & (norm > 0)
+        depth = np.where(better, overlap, depth)
+        sign = np.where(along >= 0, 1.0, -1.0)
+        ux_best = np.where(better, sign * ux, ux_best)
+        uy_best = np.where(better, sign * uy, uy_best)
+    if not with_direction:
+        return depth, None
+    return depth, np.stack([ux_best, uy_best], axis=-1)
+
+
+def _separation_vector_form(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
+                            with_direction: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`separation` as it was written before (vectors and reductions): the tests' reference."""
     d = np.asarray(c1, dtype=float) - np.asarray(c2, dtype=float)
     depth = np.full(d.shape[:-1], np.inf)
     direction = np.zeros(d.shape)

@@ -91,3 +91,26 @@ def test_a_steps_jobs_certified_in_one_call_equal_job_by_job():
                     assert np.array_equal(getattr(outcomes, f), getattr(o, f)), f
                 assert np.array_equal(np.isnan(outcomes.sim_time_s), np.isnan(o.sim_time_s))
         assert any((v >= 0).any() for v, _ in together)  # something was certified
+
+
+def test_separation_in_components_equals_the_vector_form():
+    rng = np.random.default_rng(0)
+    shapes = [((), ()), ((7,), (7,)), ((5, 3), (1, 3)), ((4, 1), (4, 6))]
+    for trial in range(200):
+        s1, s2 = shapes[trial % len(shapes)]
+        c1, c2 = rng.normal(0, 0.03, s1 + (2,)), rng.normal(0, 0.03, s2 + (2,))
+        q1, q2 = rng.normal(size=s1 + (4,)), rng.normal(size=s2 + (4,))
+        if trial % 3 == 0:
+            q1[..., :2] = 0.0  # lying flat, yawed
+        q1 /= np.linalg.norm(q1, axis=-1, keepdims=True)
+        q2 /= np.linalg.norm(q2, axis=-1, keepdims=True)
+        a1 = geometry.footprint_axes(np.array([0.05, 0.04, 0.03]), q1)
+        a2 = geometry.footprint_axes(np.array([0.05, 0.05, 0.05]), q2)
+        if trial % 5 == 0:
+            a1[..., 0, :] = 0.0  # a degenerate axis is skipped
+        for with_direction in (True, False):
+            d0, u0 = geometry._separation_vector_form(c1, a1, c2, a2, with_direction)
+            d1, u1 = geometry.separation(c1, a1, c2, a2, with_direction)
+            assert d0.shape == d1.shape and np.array_equal(d0, d1)
+            if with_direction:
+                assert u0.shape == u1.shape and np.array_equal(u0, u1)
