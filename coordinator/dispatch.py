@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import collections
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterable
 
 from stackcause import defaults
 from stackcause.errors import (
@@ -955,12 +955,21 @@ class Dispatcher:
     # -- assignment ---------------------------------------------------------------
 
     def _assign(self, now: float, out: list[Instruction]) -> None:
-        """Hand out free credits: checks first, then clients by fair share, a client's queries in turn."""
+        """Hand out free credits: checks first, then clients by fair share, a client's queries in turn.
+
+        The workers with a free credit are listed once per call, by backend, and a worker leaves the list when its
+        last credit goes, so a first run looks only at free workers of its backend (not every worker), and a call
+        with no free credit returns after one pass over the workers."""
+        available: dict[str, list[WorkerState]] = {}
+        for w in self.workers.values():
+            if w.credits > 0 and self._available(w, now):
+                available.setdefault(w.backend, []).append(w)
         while True:
-            free = {w.backend for w in self.workers.values() if self._available(w, now)}
+            free = {b for b, ws in available.items() if ws}
             if not free:
                 return
             if self._assign_votes(free, now, out):
+                self._drop_spent(available)
                 continue
             waiting: dict[str, list[QueryState]] = collections.defaultdict(list)
             for q in self.queries.values():
@@ -969,17 +978,24 @@ class Dispatcher:
             progressed = False
             for client in self.fair.order(waiting):
                 for q in sorted(waiting[client], key=lambda s: (s.served, s.started_at, s.query_id)):
-                    if self._assign_from(q, q.queue, now, out, vote=False):
+                    if self._assign_from(q, q.queue, now, out, vote=False, available=available.get(q.backend, ())):
                         progressed = True
                         break
                 if progressed:
                     break
             if not progressed:
                 return
+            self._drop_spent(available)
+
+    @staticmethod
+    def _drop_spent(available: dict[str, list[WorkerState]]) -> None:
+        for backend, workers in available.items():
+            if any(w.credits <= 0 for w in workers):
+                available[backend] = [w for w in workers if w.credits > 0]
 
     def _assign_votes(self, free: set[str], now: float, out: list[Instruction]) -> bool:
-        for q in sorted(self.queries.values(), key=lambda s: s.started_at):
-            if q.votes and q.backend in free and self._assign_from(q, q.votes, now, out, vote=True):
+        for q in sorted((q for q in self.queries.values() if q.votes), key=lambda s: s.started_at):
+            if q.backend in free and self._assign_from(q, q.votes, now, out, vote=True):
                 return True
         return False
 
@@ -987,7 +1003,7 @@ class Dispatcher:
         return worker.credits > 0 and self._eligible(worker, now) and worker.cooldown_until <= now
 
     def _assign_from(self, q: QueryState, jobs: collections.deque[str], now: float, out: list[Instruction],
-                     *, vote: bool) -> bool:
+                     *, vote: bool, available: Iterable[WorkerState] | None = None) -> bool:
         """Give the first job of ``jobs`` that a free worker may run to one; False if none could go."""
         for _ in range(len(jobs)):
             job_id = jobs.popleft()
@@ -1002,7 +1018,7 @@ class Dispatcher:
                 js.queued = False
                 self._maybe_forget(q, js)
                 continue
-            worker = self._pick_worker(q, js, now)
+            worker = self._pick_worker(q, js, now, available)
             if worker is None:
                 jobs.append(job_id)  # none free for this one now; look at the next
                 continue
@@ -1022,11 +1038,17 @@ class Dispatcher:
             return True
         return False
 
-    def _pick_worker(self, q: QueryState, js: JobState, now: float) -> WorkerState | None:
+    def _pick_worker(self, q: QueryState, js: JobState, now: float,
+                     available: Iterable[WorkerState] | None = None) -> WorkerState | None:
+        """The free worker with the most credits per slot (ties: the larger id) among those that may run ``js``;
+        ``available``: the free workers of the query's backend, if the caller has them listed."""
         running = {self.attempts[a].worker_id for a in js.live if a in self.attempts}
         avoid = set(js.results) | set(js.failed_on) | running
         if js.accepted_from is not None:
             candidates = [w for w in self._voters(q, js, now) if w.worker_id not in running]
+        elif available is not None:  # listed free by the caller in this call, at this ``now``
+            free = [w for w in available if w.credits > 0 and w.worker_id not in avoid]
+            return max(free, key=lambda w: (w.credits / w.capacity, w.worker_id)) if free else None
         else:
             candidates = [w for w in self.workers.values() if w.backend == q.backend and w.worker_id not in avoid]
         best: WorkerState | None = None
