@@ -64,12 +64,16 @@ class EmbeddedFarm:
         quiet: bool = True,
         loopback_tcp: bool = False,
         directory: str | None = None,
+        ready_workers: int | None = None,
     ):
         """``loopback_tcp``: listen on a free ``tcp/127.0.0.1`` port instead of the private unix socket, for tools
         that speak TCP only (every local user can then reach the farm). ``directory``: put the socket in this
         directory (made 0700; kept when the farm ends, its socket removed) instead of a fresh one (the warm farm,
-        coordinator/warm.py)."""
+        coordinator/warm.py). ``ready_workers``: enter once this many workers have joined (default: all of them);
+        the rest join while the first queries run (the answers do not depend on how many workers there are), and a
+        worker that exits during start-up still ends the wait with its error while the wait lasts."""
         self.n_workers = default_worker_count() if workers is None else workers
+        self.ready_workers = self.n_workers if ready_workers is None else max(1, min(int(ready_workers), self.n_workers))
         self.backend = backend
         self.config = config or CoordinatorConfig(dispatch=DispatchConfig(verify_fraction=0.0))
         self.start_timeout_s = start_timeout_s
@@ -107,10 +111,11 @@ class EmbeddedFarm:
         return self
 
     def _wait_for_workers(self) -> None:
-        """Until every worker has joined; a worker that exits first ends the wait with its own error."""
+        """Until ``ready_workers`` (every worker unless asked) have joined; a worker that exits first ends the wait
+        with its own error."""
         assert self.service is not None
         deadline = time.monotonic() + self.start_timeout_s
-        while not self.service.wait_for_workers(self.n_workers, self.backend, 0.05):
+        while not self.service.wait_for_workers(self.ready_workers, self.backend, 0.05):
             dead = [p for p in self.processes if p.poll() is not None]
             if dead:
                 raise FarmError(f"a local worker exited during start-up (exit code {dead[0].returncode})"

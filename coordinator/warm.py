@@ -255,6 +255,9 @@ def serve(directory: Path, key: str, backend: str, workers: int, idle_s: float) 
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # This process is a coordinator alone, as `stackcause serve`: the GIL handed between its threads every 1 ms
+    # instead of 5, so the engine thread sending a wave's jobs waits less behind a plan step or a reply's decoding.
+    sys.setswitchinterval(0.001)
     socket_dir.mkdir(mode=0o700, exist_ok=True)
     try:
         with EmbeddedFarm(workers=workers, backend=backend, directory=str(socket_dir)) as farm:

@@ -384,7 +384,8 @@ def _client(args: argparse.Namespace) -> Iterator[Any]:
         with warm.warm_client(backend, args.workers, timeout_s=args.timeout) as client:
             yield client
         return
-    with EmbeddedFarm(workers=args.workers, backend=backend) as farm:
+    # a farm for this command only: its query starts once the first worker is in (the others join as it runs)
+    with EmbeddedFarm(workers=args.workers, backend=backend, ready_workers=1) as farm:
         for other in getattr(args, "extra_backends", ()):  # an ensemble's other engines: a worker each
             farm.add_worker(backend=other)
             if farm.service is not None and not farm.service.wait_for_workers(1, other, 60.0):

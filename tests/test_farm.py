@@ -230,6 +230,16 @@ def test_a_worker_that_joins_mid_query_gets_work():
         assert len(workers) == 2 and all(w["rollouts_done"] > 0 for w in workers)
 
 
+def test_a_farm_ready_at_its_first_worker_answers_like_the_whole_farm():
+    # the CLI's farm for one command starts its query once one worker is in; the others join as it runs
+    request = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), **NOISY5}
+    with EmbeddedFarm(workers=2, backend="mujoco", ready_workers=1) as f, Client(f.endpoint, timeout_s=120) as c:
+        assert len(f.processes) == 2 and f.service.wait_for_workers(1, timeout_s=0.1)
+        answer = c.query("stability", request)
+        assert f.service.wait_for_workers(2, timeout_s=30)  # the second one joined too
+    same_estimate(answer, in_process(request))
+
+
 def test_serve_and_worker_commands_as_separate_processes(tmp_path):
     """The multi-process shape an operator runs: `stackcause serve` and `stackcause worker`."""
     from stackcause.zenoh_config import free_tcp_endpoint
