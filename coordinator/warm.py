@@ -260,7 +260,9 @@ def serve(directory: Path, key: str, backend: str, workers: int, idle_s: float) 
     sys.setswitchinterval(0.001)
     socket_dir.mkdir(mode=0o700, exist_ok=True)
     try:
-        with EmbeddedFarm(workers=workers, backend=backend, directory=str(socket_dir)) as farm:
+        # ready once its first worker is in, as a command's own farm: the command that started it need not wait
+        # for the rest (they join while its query runs; answers do not depend on worker count)
+        with EmbeddedFarm(workers=workers, backend=backend, directory=str(socket_dir), ready_workers=1) as farm:
             assert farm.service is not None
             users_path.touch(mode=0o600)
             tmp = ready_path.with_suffix(f".{pid}.tmp")
