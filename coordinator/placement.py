@@ -329,6 +329,7 @@ class PlacementPlan:
     """
 
     kind = "placement"
+    impute_early = True  # impute a sample once its part of a wave is in (False: at the wave's end; the same state)
 
     def __init__(self, request: PlacementRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS, lookahead: int = 0,
                  state_indices: np.ndarray | None = None):
@@ -364,6 +365,7 @@ class PlacementPlan:
         self._lattice = np.stack([cell % request.grid, cell // request.grid], axis=1).astype(np.int64)
         self._groups = [np.flatnonzero(self.grid.yaw_index == y) for y in range(len(request.yaws))]
         self._dirty: set[int] = set()  # samples with simulated outcomes not yet used for imputation
+        self._open = np.zeros(self.cap, dtype=np.int64)  # per sample: segments of live jobs covering it
         self.cands: list[_Candidate] = [
             _Candidate(self._known_mat[c], np.zeros(self.cap, dtype=bool)) for c in range(n_grid)
         ]
@@ -462,6 +464,8 @@ class PlacementPlan:
             key = self._next_key
             self._next_key += 1
             self._jobs[key] = list(current)
+            for _, lo, hi in current:
+                self._open[lo:hi] += 1
             jobs.append(RolloutJob(key, self.scene, poses, self.request.settings, tag=tuple(current)))
             self._planned += size
             current, size = [], 0
@@ -509,11 +513,20 @@ class PlacementPlan:
             row += m
             if c not in touched:
                 touched.append(c)
+        for _, lo, hi in segments:
+            self._open[lo:hi] -= 1
         self._done += row
         if self.convex:
-            # Waves: nothing is judged or imputed until every job of the wave is in, so
-            # the state after a wave is a function of the wave's outcomes alone.
-            return self._wave_step() if not self._jobs else Step()
+            # Waves: nothing is judged until every job of the wave is in, so the state after a wave is a
+            # function of the wave's outcomes alone. A sample is imputed as soon as every job of the wave
+            # that covers it is in: imputing sample k reads and writes column k only, which nothing else
+            # of the wave changes any more, so that is the state imputing it at the wave's end would give,
+            # for any arrival order (and the work overlaps the jobs still out).
+            if self._jobs:
+                if self.impute_early:
+                    self._impute([k for k in sorted(self._dirty) if self._open[k] == 0])
+                return Step()
+            return self._wave_step()
         new_segments: list[tuple[int, int, int]] = []
         for c in sorted(touched):
             self._advance(c, new_segments)
@@ -564,6 +577,7 @@ class PlacementPlan:
         for key in out:
             for c, lo, hi in self._jobs.pop(key):
                 self._cand(c).live[lo:hi] = False
+                self._open[lo:hi] -= 1
         return out
 
     # -- imputation (impute = "convex") ------------------------------------------------------
@@ -586,9 +600,11 @@ class PlacementPlan:
                 return Step(jobs=more)
             return Step(answer=self.answer())
 
-    def _impute(self) -> None:
-        """Fill unknown outcomes that per-sample convexity implies from the simulated ones."""
-        for k in sorted(self._dirty):
+    def _impute(self, samples: list[int] | None = None) -> None:
+        """Fill unknown outcomes that per-sample convexity implies from the simulated ones, for ``samples``
+        (default: every sample with new simulated outcomes). Sample k's imputation depends on column k alone."""
+        todo = sorted(self._dirty) if samples is None else samples
+        for k in todo:
             for cols in self._groups:
                 sim = self._sim[cols, k]
                 stood = cols[sim == 1]
@@ -604,7 +620,10 @@ class PlacementPlan:
                 rest = unknown[~inside]
                 if len(fell) and len(rest):  # beyond any fall, as seen from the stood hull
                     self._known_mat[rest[in_any_shadow(hull, self._lattice[fell], self._lattice[rest])], k] = 0
-        self._dirty.clear()
+        if samples is None:
+            self._dirty.clear()
+        else:
+            self._dirty.difference_update(samples)
 
     def _probes(self) -> list[tuple[int, int, int]]:
         """The next wave: per sample, simulations that bisect toward the needed unknown outcomes.

@@ -19,7 +19,7 @@ from stackcause.coordinator.placement import PlacementPlan, parse_placement
 from stackcause.coordinator.plans import RolloutJob
 from stackcause.coordinator.requests import Limits
 from stackcause.noise import SensorNoise, sample_true_states
-from stackcause.physics import SimSettings
+from stackcause.physics import RolloutOutcomes, SimSettings
 
 from .towers import column
 
@@ -114,3 +114,84 @@ def test_separation_in_components_equals_the_vector_form():
             assert d0.shape == d1.shape and np.array_equal(d0, d1)
             if with_direction:
                 assert u0.shape == u1.shape and np.array_equal(u0, u1)
+
+
+def _run_shuffled(plan, backend, seed):
+    rng = random.Random(seed)
+    pending, cancelled = [], set()
+    step = plan.start()
+    while True:
+        pending.extend(step.jobs)
+        cancelled.update(step.cancel)
+        if step.answer is not None:
+            return step.answer
+        pending = [j for j in pending if j.key not in cancelled]
+        job = pending.pop(rng.randrange(len(pending)))
+        step = plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings))
+
+
+def test_imputing_a_sample_once_its_part_of_a_wave_is_in_changes_nothing(examples_dir):
+    from stackcause.backends import create_backend
+    from stackcause.coordinator.local import run_plan
+
+    class Counting(PlacementPlan):
+        early = 0
+
+        def _impute(self, samples=None):
+            if samples:
+                type(self).early += len(samples)
+            super()._impute(samples)
+
+    req = parse_placement({"tower": json.loads((examples_dir / "tower5.json").read_text()),
+                           "block": json.loads((examples_dir / "block.json").read_text()),
+                           "grid": 7, "samples_per_candidate": 40, "seed": 3,
+                           "sensor_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003},
+                           "actuation_noise": {"sigma_x_m": 0.006, "sigma_y_m": 0.006}}, Limits())
+    with create_backend("mujoco") as backend:
+        late = PlacementPlan(req, job_rollouts=9)
+        late.impute_early = False
+        reference = run_plan(late, backend)
+        for seed, job_rollouts in ((1, 9), (2, 5), (3, 25)):
+            plan = Counting(req, job_rollouts=job_rollouts)
+            answer = _run_shuffled(plan, backend, seed)
+            assert {**answer, "backend": "mujoco"} == reference
+            assert np.array_equal(plan._known_mat, late._known_mat) and np.array_equal(plan._sim, late._sim)
+    assert Counting.early > 0  # samples were imputed before their wave ended
+    assert reference["outcomes"]["imputed"] > 0 and reference["outcomes"]["simulated"] > 0
+
+
+def test_imputing_early_changes_nothing_where_outcomes_are_not_convex():
+    # a ring with holes (falls inside stood hulls, per sample): what is imputed before a conflict is seen stays,
+    # so imputing a sample before every job of its wave that covers it is in would change the state here
+    from .towers import aligned
+
+    req = parse_placement({"tower": aligned(2).to_dict(), "block": {"name": "next", "size": [0.05] * 3, "mass": 0.1},
+                           "grid": 7, "samples_per_candidate": 30, "seed": 1,
+                           "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
+                           "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}}, Limits())
+    n = 7
+    rng = np.random.default_rng(5)
+    holes = rng.random((n * n + 1, 30)) < 0.15
+
+    def run(plan, seed):
+        order = random.Random(seed)
+        pending = []
+        step = plan.start()
+        while step.answer is None:
+            pending.extend(step.jobs)
+            job = pending.pop(order.randrange(len(pending)))
+            fell = np.array([c < n * n and (holes[c, k] or abs(c % n - 3) + abs(c // n - 3) > 3 + k % 2)
+                             for c, lo, hi in job.tag for k in range(lo, hi)])
+            outcomes = RolloutOutcomes.empty(len(fell), 3)
+            outcomes.fell = fell
+            step = plan.on_result(job, outcomes)
+        return step.answer
+
+    late = PlacementPlan(req, job_rollouts=6)
+    late.impute_early = False
+    reference = run(late, 0)
+    assert reference["imputation_conflicts"] > 0
+    for seed in (1, 2, 3):
+        plan = PlacementPlan(req, job_rollouts=6)
+        assert run(plan, seed) == reference
+        assert np.array_equal(plan._known_mat, late._known_mat)
