@@ -571,6 +571,10 @@ class CoordinatorService:
             self._reply_error(request.query, exc, request.as_json)
             return
         query_id = self._by_client.get((request.client, client_id))
+        if query_id is not None and query_id in self._open and self._stop_with_best_so_far(query_id):
+            self._reply_ok(request.query, {"query": "cancel", "cancelled": True, "id": client_id, "query_id": query_id,
+                                           "answer": "best_so_far"}, request.as_json)
+            return
         open_query = self._pop_open(query_id) if query_id is not None else None
         if open_query is None:
             self._reply_ok(request.query, {"query": "cancel", "cancelled": False, "id": client_id}, request.as_json)
@@ -580,6 +584,17 @@ class CoordinatorService:
         self._reply_error(open_query.query, QueryCancelled("cancelled by the client"), open_query.as_json)
         self._reply_ok(request.query, {"query": "cancel", "cancelled": True, "id": client_id, "query_id": query_id},
                        request.as_json)
+
+    def _stop_with_best_so_far(self, query_id: str) -> bool:
+        """Cancel hook for anytime queries (the sequence query, docs/sequence.md): ask the query's plan to stop and
+        answer with its best plan so far, marked partial, instead of ``cancelled``. True if it will (the query then
+        ends as any other, through the plan's answer); False for every other plan, which is cancelled as before.
+        Only sets a flag the plan reads when it is next fed, on its plan thread."""
+        from .sequence import request_stop
+
+        with self._plans_lock:
+            entry = self._plans.get(query_id)
+        return entry is not None and request_stop(entry[1], "cancelled")
 
     def _send(self, ins: dispatch.SendJob) -> None:
         job = ins.job

@@ -605,6 +605,8 @@ def _build_subcommand(sub: Any) -> None:
                    help="per-step P(stands) a step must reach, as in the centroid rule (default 0: none)")
     p.add_argument("--budget", type=int, default=DEFAULT_BUDGET, metavar="N",
                    help=f"rollouts the search may use (default {DEFAULT_BUDGET}); the best plan so far is returned")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="stop after S seconds with the best plan so far, marked partial (not reproducible)")
     p.add_argument("--samples", type=int, default=DEFAULT_SEQUENCE_SAMPLES, metavar="N",
                    help=f"samples per candidate at the last elimination round (default {DEFAULT_SEQUENCE_SAMPLES})")
     p.add_argument("--beam", type=int, default=DEFAULT_BEAM, help=f"beam width (default {DEFAULT_BEAM})")
@@ -636,6 +638,8 @@ def cmd_build(args: argparse.Namespace) -> int:
     tower = load_tower(args.tower, check_physics=False)
     blocks = [load_json_file(path, f"blocks[{k}]") for k, path in enumerate(args.blocks)]
     options = {"samples": args.samples, "beam": args.beam, "grid": args.grid, **_placement_options(args)}
+    if args.time_limit is not None:
+        options["time_limit_s"] = args.time_limit
     with _client(args) as client:
         with _progress(str(args.tower)) as bar:
             answer = client.sequence(

@@ -5,6 +5,7 @@ state machine), ``presentation`` (the answer and its text)."""
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -16,18 +17,20 @@ from .plan import SequencePlan
 from .presentation import format_sequence, sequence_answer
 
 __all__ = ["SequencePlan", "SequenceRequest", "format_sequence", "make_sequence_plan", "parse_sequence",
-           "sequence_answer", "sequence_cost"]
+           "request_stop", "sequence_answer", "sequence_cost"]
 
 
 def make_sequence_plan(request: SequenceRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS) -> Any:
-    """The sequence query's plan: conditioned on the observed tower standing unless the request says not."""
+    """The sequence query's plan: conditioned on the observed tower standing unless the request says not.
+    A time limit counts from now (the evidence's rollouts included)."""
+    started = time.monotonic()
     if not request.given_standing:
-        return SequencePlan(request, job_rollouts=job_rollouts)
+        return SequencePlan(request, job_rollouts=job_rollouts, started_at=started)
     evidence = StandingEvidence(request.tower, request.sensor_noise, request.seed, request.settings,
                                 wanted=request.samples, job_rollouts=job_rollouts)
 
     def build(accepted: np.ndarray | None) -> SequencePlan:
-        return SequencePlan(request, job_rollouts=job_rollouts, state_indices=accepted)
+        return SequencePlan(request, job_rollouts=job_rollouts, state_indices=accepted, started_at=started)
 
     return GivenStanding(evidence, build, kind=SequencePlan.kind, backend=request.backend)
 
@@ -52,6 +55,14 @@ def search_of(plan: Any) -> SequencePlan | None:
         plan = getattr(plan, "inner", None) if isinstance(plan, GivenStanding) else getattr(plan, "plan", None)
         seen += 1
     return plan if isinstance(plan, SequencePlan) else None
+
+
+def request_stop(plan: Any, reason: str = "cancelled") -> bool:
+    """Ask a built query plan to stop and answer with its best plan so far (the coordinator's cancel hook,
+    coordinator/service.py). True if it is a sequence search that will; False for any other plan, or a sequence
+    query still gathering its standing evidence (no search yet), which are cancelled as before."""
+    search = search_of(plan)
+    return search is not None and search.request_stop(reason)
 
 
 def run_anytime(plan: Any, backend: Any, should_stop: Any = None) -> dict[str, Any]:

@@ -52,6 +52,7 @@ DEFAULT_SEQUENCE_GRID = 3
 DEFAULT_BEAM = 4
 DEFAULT_SEQUENCE_SAMPLES = 64
 DEFAULT_BUDGET = 4000
+MAX_TIME_LIMIT_S = 600.0  # the farm's default query timeout (coordinator/dispatch.py)
 FIRST_LOOK = 4  # samples per candidate in the first elimination round
 ORDERS = ("fixed", "free")
 OBJECTIVES = ("complete", "height", "target")
@@ -89,6 +90,7 @@ class SequenceRequest:
     given_standing: bool = True
     observation: ConditionedTower | None = None
     physics_only: bool = False
+    time_limit_s: float | None = None  # stop then with the best plan so far (wall clock: not reproducible)
 
     @property
     def steps(self) -> int:
@@ -99,7 +101,7 @@ class SequenceRequest:
 SEQUENCE_FIELDS = {
     "v", "tower", "blocks", "order", "horizon", "objective", "target_height", "step_threshold", "budget", "samples",
     "beam", "grid", "yaws", "seed", "sensor_noise", "actuation_noise", "backend", "settings", "given_standing",
-    "conditioning", "physics_only",
+    "conditioning", "physics_only", "time_limit_s",
 }
 
 
@@ -188,6 +190,7 @@ def parse_sequence(data: Any, limits: Limits) -> SequenceRequest:
         given_standing=bool_field(data, "given_standing", defaults.GIVEN_STANDING),
         observation=observation,
         physics_only=bool_field(data, "physics_only", False),
+        time_limit_s=time_limit_field(data),
     )
     check_resting(request)
     first = first_round_rollouts(request)
@@ -196,6 +199,20 @@ def parse_sequence(data: Any, limits: Limits) -> SequenceRequest:
                            f"({first} rollouts: {first // FIRST_LOOK} candidates x {FIRST_LOOK} samples)",
                            field="budget", limit=first)
     return request
+
+
+def time_limit_field(data: dict[str, Any]) -> float | None:
+    """``time_limit_s``: absent or null (the budget alone bounds the search), else seconds in (0, 600]."""
+    if data.get("time_limit_s") is None:
+        return None
+    value = data["time_limit_s"]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise InvalidInput("must be a positive number of seconds (or null)", field="time_limit_s",
+                           limit=MAX_TIME_LIMIT_S)
+    if value > MAX_TIME_LIMIT_S:
+        raise LimitExceeded(f"{value:g} s is over the limit of {MAX_TIME_LIMIT_S:g} s", field="time_limit_s",
+                            limit=MAX_TIME_LIMIT_S)
+    return float(value)
 
 
 # --- geometry of a step ---------------------------------------------------------------

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Iterator
 
@@ -54,6 +56,29 @@ from .model import (
 
 KEEP_FRACTION = 1.0 / 3.0  # of the children still in the race, kept at each elimination round
 FIRST_PASS_SAMPLES = 16
+TIE_SAMPLES = 2  # children whose values differ by at most this many samples' worth (or 5%) count as tied
+
+
+def tie_tolerance(n: int) -> float:
+    """Values within this of the best are tied for the selection's spread (two samples in n, at least 0.05)."""
+    return max(TIE_SAMPLES / max(1, n), 0.05)
+
+
+def pose_distance(a: "Node", b: "Node") -> float:
+    """How far apart two prefixes' poses are: the steps' (u, v) offsets in their supports' frames, compared step
+    by step (metres); prefixes of different block orders are as far apart as can be."""
+    if a.blocks != b.blocks:
+        return math.inf
+    return math.sqrt(sum((x.u - y.u) ** 2 + (x.v - y.v) ** 2 + (0.01 * (x.yaw_rel - y.yaw_rel)) ** 2
+                         for x, y in zip(_candidates(a), _candidates(b))))
+
+
+def _candidates(node: "Node") -> list[Candidate]:
+    out = []
+    while node is not None and node.candidate is not None:
+        out.append(node.candidate)
+        node = node.parent  # type: ignore[assignment]
+    return out
 
 
 @dataclass(eq=False)
@@ -107,8 +132,13 @@ class SequencePlan:
     kind = "sequence"
 
     def __init__(self, request: SequenceRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS,
-                 state_indices: np.ndarray | None = None):
+                 state_indices: np.ndarray | None = None, clock: Any = time.monotonic,
+                 started_at: float | None = None):
         self.request = request
+        self.clock = clock  # read only for the request's time_limit_s (a wall-clock stop is not reproducible)
+        self._started_at = started_at  # when the query's plan was built (the evidence's time counts), else start()
+        self._stop = threading.Event()  # set from any thread (request_stop): answer with the best plan so far
+        self.stop_reason: str | None = None
         self.backend = request.backend
         self.job_rollouts = max(1, int(job_rollouts))
         self.cap = request.samples if state_indices is None else min(request.samples, len(state_indices))
@@ -143,12 +173,47 @@ class SequencePlan:
     # -- the protocol -------------------------------------------------------------------
 
     def start(self) -> Step:
+        if self._started_at is None:
+            self._started_at = self.clock()
         return self._advance()
+
+    def request_stop(self, reason: str = "cancelled") -> bool:
+        """Ask the search to stop and answer with its best plan so far, marked partial (thread-safe: it only sets
+        a flag; the plan answers at the next result it is fed, or, if it has no plan yet, as soon as its first
+        elimination round is in). False if the plan has already answered."""
+        if self._answer is not None:
+            return False
+        if self.stop_reason is None:
+            self.stop_reason = reason
+        self._stop.set()
+        return True
+
+    def _stopping(self) -> bool:
+        """Stop now: asked to (``request_stop``) or past the request's time limit, and there is a plan to give."""
+        if self._answer is not None or (self.best is None and self.best_partial is None):
+            return False
+        if self._stop.is_set():
+            return True
+        limit = self.request.time_limit_s
+        if limit is not None and self._started_at is not None and self.clock() - self._started_at >= limit:
+            self.stop_reason = self.stop_reason or "time_limit"
+            return True
+        return False
+
+    def _stop_now(self) -> Step:
+        """The best plan so far as the answer; the jobs still out are no longer needed."""
+        from .presentation import sequence_answer
+
+        outstanding = sorted(self._jobs)
+        self._jobs.clear()
+        self._search.close()
+        self._answer = sequence_answer(self, stopped=True)
+        return Step(cancel=outstanding, answer=self._answer)
 
     def on_result(self, job: RolloutJob, outcomes: RolloutOutcomes) -> Step:
         segments = self._jobs.pop(job.key, None)
         if segments is None:
-            return Step()  # a duplicate
+            return Step()  # a duplicate, or a job still out when the search stopped
         row = 0
         for key, idx in segments:
             node = self.nodes[key]
@@ -162,6 +227,8 @@ class SequencePlan:
             node.live[idx] = False
             row += m
         self.simulated += row
+        if self._stopping():
+            return self._stop_now()
         if self._jobs:
             return Step()
         return self._advance()
@@ -171,6 +238,8 @@ class SequencePlan:
 
     def _advance(self) -> Step:
         """Run the search to its next wave (or its end)."""
+        if self._stopping():
+            return self._stop_now()
         try:
             wave = next(self._search)
         except StopIteration:
@@ -178,13 +247,18 @@ class SequencePlan:
 
             self._answer = sequence_answer(self)
             return Step(answer=self._answer)
+        if self._stopping():  # asked to stop before the first plan was known: the first one is given
+            return self._stop_now()
         return Step(jobs=self._pack(wave))
 
     def best_so_far(self) -> dict[str, Any]:
         """The answer as it would be if the search stopped now (anytime)."""
         from .presentation import sequence_answer
 
-        return self._answer if self._answer is not None else sequence_answer(self, stopped=True)
+        if self._answer is None:
+            self.stop_reason = self.stop_reason or "stopped"
+            return sequence_answer(self, stopped=True)
+        return self._answer
 
     # -- nodes ---------------------------------------------------------------------------
 
@@ -374,8 +448,9 @@ class SequencePlan:
                     self._note_partial(race[0], look)
                 if look < n:
                     count = max(width, math.ceil(len(race) * KEEP_FRACTION))
-                    race = race[:count] + [k for k in keep if k not in race[:count]]
-            chosen = self._diverse(race, width, n)
+                    kept = self._select(race, count, look)
+                    race = kept + [k for k in keep if k not in kept]
+            chosen = self._select(race, width, n)
             chosen += [k for k in keep if k not in chosen]
             for node in kids:
                 considered.setdefault(node.parent.key, []).append((node, last_look.get(node.key, 0)))  # type: ignore[union-attr]
@@ -394,18 +469,32 @@ class SequencePlan:
         self.passes_done.append({"beam": width, "samples": n, "rollouts_simulated": self.simulated,
                                  "value": self.value(self.best, n)})
 
-    def _diverse(self, race: list[Node], width: int, n: int) -> list[Node]:
-        """The next beam from ranked children: the best of each distinct block order first, then by rank."""
+    def _select(self, race: list[Node], count: int, n: int) -> list[Node]:
+        """``count`` of the ranked children ``race`` (judged on samples [0, n)), for the next elimination round or
+        the next beam: the best child of each distinct block order first (so a free order keeps several orders
+        alive); then, among the children *tied* with the best (value within :func:`tie_tolerance`), the ones
+        farthest from those chosen (their poses, step by step, in the supports' frames); then the rest by rank.
+
+        Why spread among ties: the value so far cannot tell apart poses that all stand now, and breaking its ties
+        by nearness to the centre (the rank's tie-break) would make the beam the greedy's choice repeated; the
+        later steps need the pose far from it as often as near (the counterweight case, docs/sequence.md)."""
         chosen: list[Node] = []
         orders: set[tuple[int, ...]] = set()
         for node in race:
-            if len(chosen) >= width:
+            if len(chosen) >= count:
                 break
             if node.blocks not in orders:
                 chosen.append(node)
                 orders.add(node.blocks)
+        if race and len(chosen) < count:
+            best = self.value(race[0], n)
+            tol = tie_tolerance(n)
+            tied = [node for node in race if node not in chosen and self.value(node, n) >= best - tol]
+            while tied and len(chosen) < count:
+                far = max(range(len(tied)), key=lambda i: (min(pose_distance(tied[i], c) for c in chosen), -i))
+                chosen.append(tied.pop(far))
         for node in race:
-            if len(chosen) >= width:
+            if len(chosen) >= count:
                 break
             if node not in chosen:
                 chosen.append(node)

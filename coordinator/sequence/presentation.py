@@ -61,6 +61,29 @@ def _step_dict(plan: "SequencePlan", node: "Node", n: int) -> dict[str, Any]:
     }
 
 
+STOP_REASONS = {
+    "cancelled": "the query was cancelled",
+    "time_limit": "the query's time limit ran out",
+    "stopped": "the search was stopped",
+}
+
+
+def _partial_marks(plan: "SequencePlan") -> dict[str, Any]:
+    """What a search stopped early (cancel, time limit, in-process stop) says about itself: ``partial``, why, and
+    how much of its budget it used."""
+    req = plan.request
+    reason = plan.stop_reason or "stopped"
+    done = len(plan.passes_done)
+    return {
+        "partial": True,
+        "stop_reason": reason,
+        "budget_used": plan.simulated / req.budget,
+        "partial_reason": (f"{STOP_REASONS.get(reason, reason)} after {plan.simulated} of {req.budget} rollouts "
+                           f"({done} of {len(plan.passes)} search passes finished): this is the best plan found so "
+                           "far" + ("" if done else ", from a search that had not finished its first pass")),
+    }
+
+
 def sequence_answer(plan: "SequencePlan", stopped: bool = False) -> dict[str, Any]:
     req = plan.request
     if plan.best is not None:
@@ -111,6 +134,9 @@ def sequence_answer(plan: "SequencePlan", stopped: bool = False) -> dict[str, An
     if low:
         out["note"] = (f"step(s) {', '.join(str(k) for k in low)} are under the per-step threshold "
                        f"{req.step_threshold:g}: no candidate of theirs cleared it")
+    out["partial"] = False
+    if stopped:
+        out.update(_partial_marks(plan))
     out["rollouts"] = plan.simulated
     out["rollouts_simulated"] = plan.simulated
     out["search"] = {
@@ -149,6 +175,8 @@ def format_sequence(answer: dict[str, Any]) -> str:
                      f"P(so far) = {s['p_so_far']:.3f} ({s['candidates_considered']} alternatives considered"
                      + (f"; {', '.join(s['ruled_out'])} ruled out: the rest could not be stacked after it"
                         if s.get("ruled_out") else "") + ")")
+    if answer.get("partial"):
+        lines.append(f"  PARTIAL: {answer['partial_reason']}")
     if answer.get("reason"):
         lines.append(f"  {answer['reason']}")
     if answer.get("note"):
