@@ -210,3 +210,99 @@ def test_stopped_early_the_best_plan_so_far_is_returned(mujoco):
     assert stopped["search"]["stopped"] and not full["search"]["stopped"]
     assert stopped["search"]["rollouts_search"] < full["search"]["rollouts_search"]
     assert stopped["execute"] is not None and len(stopped["plan"]) >= 1
+
+
+LEDGE = {"blocks": [
+    {"name": "base", "size": [0.08, 0.08, 0.03], "mass": 0.4, "position": [0, 0, 0.015]},
+    {"name": "shelf", "size": [0.08, 0.08, 0.02], "mass": 0.3, "position": [0.03, 0, 0.04]},
+    {"name": "ledge", "size": [0.10, 0.08, 0.01], "mass": 0.05, "position": [0.06, 0, 0.055]}]}
+LIGHT = {"name": "light", "size": [0.025, 0.025, 0.02], "mass": 0.004}
+STEEL = {"name": "steel", "size": [0.025, 0.025, 0.05], "mass": 0.25}
+
+
+def _nominal_stands(backend, tower_dict, blocks, xs):
+    """Place ``blocks`` at x = ``xs`` (y = 0, yaw 0) one on the other, exactly, and let the engine settle it."""
+    from stackcause.physics import SimSettings
+
+    from coordinator.sequence.model import drop_block, scene_for
+
+    tower = parse_tower(tower_dict)
+    world, sizes = tower.poses[None], tower.sizes
+    for block, x in zip(blocks, xs):
+        size = np.array(block["size"], dtype=float)
+        world = drop_block(world, sizes, size, np.array([[x, 0.0]]), np.array([0.0]))
+        sizes = np.vstack([sizes, size[None]])
+    placed = [parse_block({**b, "position": [0, 0, 0]}) for b in blocks]
+    return not bool(backend.simulate(scene_for(tower, placed), world, SimSettings()).fell[0])
+
+
+def test_an_early_pose_matters_greedy_leaves_the_steel_block_no_safe_pose(mujoco):
+    """Fixed order, a light block then a steel one, on a light ledge that overhangs the base (held by the heavy
+    shelf under it). Greedy puts the light block at the ledge's middle (it stands anywhere there), past the base's
+    edge, and then no pose of the steel block on it stands; the planner puts the light block on the ledge's inner
+    end, so the steel block sits over the base. Checked on the engine with the poses executed exactly, too."""
+    place = {"grid": 5, "threshold": 0.9, "samples_per_candidate": 40, **NOISE}
+    first = run_plan(PlacementPlan(parse_placement({"tower": LEDGE, "block": LIGHT, **place}, Limits())), mujoco)
+    ch = first["chosen"]
+    assert first["p_stable"] >= 0.9 and ch["x"] >= 0.05  # the middle of the ledge (x = 6 cm)
+    after = parse_tower(LEDGE).with_block(parse_block({**LIGHT, "position": [ch["x"], ch["y"], ch["z"]]}))
+    second = run_plan(PlacementPlan(parse_placement({"tower": after.to_dict(), "block": STEEL, **place}, Limits())),
+                      mujoco)
+    assert second["chosen"]["p_stable"] < 0.5  # painted into a corner: the best pose left mostly falls
+
+    answer = run_plan(plan_for(seq_request(LEDGE, [LIGHT, STEEL], grid=3, samples=32, beam=3, budget=1500)), mujoco)
+    assert answer["complete"] and answer["p_complete"] >= 0.9
+    xs = [s["x"] for s in answer["plan"]]
+    assert xs[0] <= 0.035 and xs[1] <= 0.035  # the ledge's inner end, over the base (edge at x = 4 cm)
+    assert not _nominal_stands(mujoco, LEDGE, [LIGHT, STEEL], [ch["x"], second["chosen"]["x"]])
+    assert _nominal_stands(mujoco, LEDGE, [LIGHT, STEEL], xs)
+
+
+@pytest.mark.farm
+def test_farm_cancel_and_time_limit_answer_the_best_plan_so_far_marked_partial():
+    """Real workers: a long search cancelled from another thread answers the original query with its best plan
+    so far (partial, with the budget used), not ``cancelled``; a time limit in the request does the same."""
+    import threading
+
+    from stackcause import Client
+    from stackcause.coordinator.embedded import EmbeddedFarm
+
+    long_search = seq_request(column([0.0, 0.01]), [CUBE] * 5, grid=5, samples=64, beam=8, budget=60_000)
+    with EmbeddedFarm(workers=2, backend="mujoco") as farm, Client(farm.endpoint, timeout_s=180) as client:
+        box: dict = {}
+        underway = threading.Event()
+
+        def progress(done: int, planned: int) -> None:
+            if done >= 300:
+                underway.set()
+
+        def ask() -> None:
+            try:
+                box["answer"] = client.query("sequence", long_search, progress=progress, client_id="long-search")
+            except Exception as exc:  # noqa: BLE001 - reported below
+                box["error"] = exc
+
+        thread = threading.Thread(target=ask)
+        thread.start()
+        assert underway.wait(120)
+        assert client.cancel("long-search")
+        thread.join(120)
+        assert "error" not in box, box.get("error")
+        answer = box["answer"]
+        assert answer["partial"] and answer["stop_reason"] == "cancelled" and "best plan" in answer["partial_reason"]
+        assert 300 <= answer["search"]["rollouts_search"] < 60_000
+        assert answer["budget_used"] == answer["search"]["rollouts_search"] / 60_000
+        assert answer["execute"] is not None and answer["plan"][0] == answer["execute"]
+
+        timed = client.query("sequence", {**long_search, "time_limit_s": 2.0})
+        assert timed["partial"] and timed["stop_reason"] == "time_limit" and timed["budget_used"] < 1
+        assert timed["execute"] is not None
+        with pytest.raises(LimitExceeded) as err:
+            client.query("sequence", {**long_search, "time_limit_s": 601})
+        assert err.value.field == "time_limit_s" and err.value.details["limit"] == 600
+        with pytest.raises(InvalidInput) as err:
+            client.query("sequence", {**long_search, "time_limit_s": -1})
+        assert err.value.field == "time_limit_s"
+        # the farm keeps serving, and an uncancelled search is whole
+        whole = client.query("sequence", seq_request(column([0.0]), [CUBE], budget=400, samples=16))
+        assert whole["partial"] is False and whole["complete"]

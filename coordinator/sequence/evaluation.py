@@ -58,8 +58,12 @@ HEIGHTS_M = (0.02, 0.03, 0.04)
 DENSITY_KG_M3 = (250.0, 1500.0)
 
 
+FAMILIES = ("mixed", "ledge")
+
+
 @dataclass(frozen=True)
 class TaskConfig:
+    family: str = "mixed"
     episodes: int = 20
     min_blocks: int = 3
     max_blocks: int = 8
@@ -96,6 +100,65 @@ class Outcome:
 
 
 def make_episode(cfg: TaskConfig, index: int) -> Episode:
+    """An episode of the configured family (:func:`mixed_episode`, :func:`ledge_episode`)."""
+    return ledge_episode(cfg, index) if cfg.family == "ledge" else mixed_episode(cfg, index)
+
+
+def _r(x: float, digits: int = 4) -> float:
+    return float(round(float(x), digits))
+
+
+def ledge_episode(cfg: TaskConfig, index: int) -> Episode:
+    """The family where an early pose matters (fixed order). The tower: an 8 x 8 x 3 cm base, a heavy 8 x 8 x 2 cm
+    shelf offset 2.5-3.5 cm towards +x or -x, and on it a light 1 cm plate (the ledge) 9-10 cm long, offset
+    2.5-3.2 cm further out, past the base's edge, held up by the shelf's weight. The blocks: first a light one
+    (2.5-3 cm footprint, 2 cm high, 3-6 g), then a dense one (its footprint no larger, 4-5 cm high, 0.2-0.3 kg: a
+    steel block), then up to 6 more (2-2.5 cm footprints, 2-3 cm high, densities 250-1500 kg/m^3), each
+    footprint no larger than the one before (an order that can be built).
+
+    The light block stands anywhere on the ledge, so the greedy puts it at the ledge's middle, past the base's
+    edge; from there the dense block can reach only about 1 cm inwards, still past the edge, and the whole tower
+    tips. Placed first on the ledge's inner end, the light block lets the dense one sit over the base. Whether
+    the trap bites depends on the draw (offsets, masses, widths): some episodes leave the greedy room."""
+    u = uniforms(cfg.seed, "eval-ledge", np.array([index]), 64)[0]
+    span = cfg.max_blocks - cfg.min_blocks + 1
+    m = cfg.min_blocks + int(u[0] * span) % span
+    sign = 1.0 if u[1] < 0.5 else -1.0
+    shelf_x = 0.025 + 0.01 * u[2]
+    shelf_mass = 0.25 + 0.1 * u[3]
+    ledge_w = 0.09 + 0.01 * u[4]
+    ledge_mass = 0.04 + 0.02 * u[5]
+    ledge_x = shelf_x + 0.025 + 0.007 * u[6]
+    # the shelf and the ledge together stay at least 4 mm inside the base's edge (the tower as given stands)
+    limit = 0.04 - 0.004
+    com = (shelf_mass * shelf_x + ledge_mass * ledge_x) / (shelf_mass + ledge_mass)
+    if com > limit:
+        ledge_x = (limit * (shelf_mass + ledge_mass) - shelf_mass * shelf_x) / ledge_mass
+    base = [{"name": "base", "size": [0.08, 0.08, 0.03], "mass": 0.4, "position": [0.0, 0.0, 0.015]},
+            {"name": "shelf", "size": [0.08, 0.08, 0.02], "mass": _r(shelf_mass, 4),
+             "position": [sign * shelf_x, 0.0, 0.04]},
+            {"name": "ledge", "size": [_r(ledge_w, 4), 0.08, 0.01], "mass": _r(ledge_mass, 4),
+             "position": [sign * ledge_x, 0.0, 0.055]}]
+    side = 0.025 + 0.005 * u[7]
+    blocks = [{"name": "k0", "size": [_r(side, 4)] * 2 + [0.02], "mass": _r(0.003 + 0.003 * u[8], 4),
+               "friction": 0.5}]
+    heavy_side = min(side, 0.025)
+    blocks.append({"name": "k1", "size": [heavy_side, heavy_side, _r(0.04 + 0.01 * u[9], 4)],
+                   "mass": _r(0.2 + 0.1 * u[10], 4), "friction": 0.5})
+    prev = heavy_side
+    for k in range(2, m):
+        side_k = min(prev, 0.02 + 0.005 * u[11 + 3 * k])
+        height = 0.02 + 0.01 * u[12 + 3 * k]
+        density = DENSITY_KG_M3[0] + u[13 + 3 * k] * (DENSITY_KG_M3[1] - DENSITY_KG_M3[0])
+        blocks.append({"name": f"k{k}", "size": [_r(side_k, 4)] * 2 + [_r(height, 4)],
+                       "mass": max(_r(side_k * side_k * height * density, 4), 0.005), "friction": 0.5})
+        prev = side_k
+    from stackcause.tower import parse_tower
+
+    return Episode(index, parse_tower({"blocks": base}), blocks)
+
+
+def mixed_episode(cfg: TaskConfig, index: int) -> Episode:
     """A base tower (a slab, sometimes with an offset block on it) and 3-8 blocks, from counter-based uniforms."""
     u = uniforms(cfg.seed, "eval-episode", np.array([index]), 64)[0]
     m = cfg.min_blocks + int(u[0] * (cfg.max_blocks - cfg.min_blocks + 1)) % (cfg.max_blocks - cfg.min_blocks + 1)
@@ -266,7 +329,7 @@ def summarise(cfg: TaskConfig, model_name: str, world_name: str, results: dict[s
 
 def format_summary(summary: dict[str, Any]) -> str:
     cfg = summary["config"]
-    lines = [f"model {summary['model']}, world {summary['world']}, {cfg['episodes']} episodes of "
+    lines = [f"family {cfg.get('family', 'mixed')}, model {summary['model']}, world {summary['world']}, {cfg['episodes']} episodes of "
              f"{cfg['min_blocks']}-{cfg['max_blocks']} blocks, order {cfg['order']}, seed {cfg['seed']}",
              "| method | success | blocks placed | no pose | fell | rollouts/decision | median s/decision | vs greedy (wins/losses, p) |",
              "|---|---|---|---|---|---|---|---|"]
@@ -315,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-blocks", type=int, default=3)
     p.add_argument("--max-blocks", type=int, default=8)
     p.add_argument("--order", choices=("fixed", "free"), default="free")
+    p.add_argument("--family", choices=FAMILIES, default="mixed",
+                   help="mixed: towers of mixed blocks (default); ledge: an early pose matters (use --order fixed)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--greedy-samples", type=int, default=40)
     p.add_argument("--greedy-grid", type=int, default=5)
@@ -329,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.counterweight:
         print(json.dumps(counterweight_case(args.model, args.seed)))
         return 0
-    cfg = TaskConfig(episodes=args.episodes, min_blocks=args.min_blocks, max_blocks=args.max_blocks, order=args.order,
+    cfg = TaskConfig(family=args.family, episodes=args.episodes, min_blocks=args.min_blocks, max_blocks=args.max_blocks, order=args.order,
                      seed=args.seed, greedy_samples=args.greedy_samples, greedy_grid=args.greedy_grid,
                      sensor_sigma_m=args.sensor_sigma, actuation_sigma_m=args.actuation_sigma,
                      planner_samples=args.planner_samples,
