@@ -67,7 +67,7 @@ def request_stop(plan: Any, reason: str = "cancelled") -> bool:
 
 def run_anytime(plan: Any, backend: Any, should_stop: Any = None) -> dict[str, Any]:
     """Run a sequence plan in this process (as :func:`coordinator.local.run_plan`), but stop when
-    ``should_stop(rollouts_done)`` says so and return the best plan found so far (``search.stopped``).
+    ``should_stop(outcomes_known)`` (the search's simulated and certified outcomes) says so and return the best plan found so far (``search.stopped``).
 
     Stopping at a wave boundary is deterministic in the rollouts done; stopping on wall time is not."""
     import collections
@@ -83,7 +83,8 @@ def run_anytime(plan: Any, backend: Any, should_stop: Any = None) -> dict[str, A
     answer = take(plan.start())
     while answer is None:
         search = search_of(plan)
-        if should_stop is not None and search is not None and search.best_partial is not None and should_stop(done):
+        if should_stop is not None and search is not None and search.best_partial is not None and should_stop(
+                search.simulated):
             answer = search.best_so_far()
             break
         job, known = queue.popleft()

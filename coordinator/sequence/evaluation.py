@@ -254,7 +254,8 @@ def run_episode(cfg: TaskConfig, ep: Episode, method: str, model: Any, world_eng
                     answer = run_plan(plan, model)
                 pose = answer["execute"]
                 block = next(b for b in left if b["name"] == pose["block"])
-                rollouts = answer["rollouts_simulated"] + answer.get("rollouts_certified", 0)
+                rollouts = (answer["rollouts_simulated"] + answer.get("rollouts_certified", 0)
+                            + answer["search"].get("certified", 0))
         except InvalidInput as exc:
             failure = f"step {step + 1}: no pose ({exc.field}: {exc.message[:80]})"
             break

@@ -156,7 +156,8 @@ class SequencePlan:
         self.nodes: dict[tuple, Node] = {(): root}
         self._cands: dict[tuple, list[Candidate]] = {}
         self.passes = self._pass_schedule()
-        self.simulated = 0
+        self.simulated = 0  # outcomes known (simulated or certified): what the budget counts
+        self.certified = 0  # of those, certified by the oracle (:meth:`_certify`)
         self.planned = 0
         self.passes_done: list[dict[str, Any]] = []
         self.best: Node | None = None  # of the last finished pass
@@ -240,16 +241,55 @@ class SequencePlan:
         """Run the search to its next wave (or its end)."""
         if self._stopping():
             return self._stop_now()
-        try:
-            wave = next(self._search)
-        except StopIteration:
-            from .presentation import sequence_answer
+        while True:
+            try:
+                wave = next(self._search)
+            except StopIteration:
+                from .presentation import sequence_answer
 
-            self._answer = sequence_answer(self)
-            return Step(answer=self._answer)
-        if self._stopping():  # asked to stop before the first plan was known: the first one is given
-            return self._stop_now()
-        return Step(jobs=self._pack(wave))
+                self._answer = sequence_answer(self)
+                return Step(answer=self._answer)
+            if self._stopping():  # asked to stop before the first plan was known: the first one is given
+                return self._stop_now()
+            wave = self._certify(wave)
+            if wave:
+                return Step(jobs=self._pack(wave))
+            # every outcome of the wave was certified: on to the next
+
+    def _certify(self, wave: list[tuple[tuple, np.ndarray]]) -> list[tuple[tuple, np.ndarray]]:
+        """Settle the wave's outcomes the static-equilibrium oracle decides (coordinator/certify.py) and return
+        the rest, to simulate. Certified: a clear fall at any step (a fallen sample's poses are never used: it
+        stays fallen for every later step), and a clear stand at a plan's last step when only standing counts
+        (objective ``complete``: no later step is planned on its poses; its height is taken at rest where it was
+        released, which is where a block in static equilibrium stays). A stand before the last step is always
+        simulated: the next step is planned on the engine's outcome pose, which the oracle does not give.
+        Certified outcomes count against the budget as simulated ones do; ``physics_only`` turns this off."""
+        if self.request.physics_only:
+            return wave
+        from ..certify import certify
+
+        rest = []
+        for key, idx in wave:
+            node = self.nodes[key]
+            poses = self._initial(key, idx)
+            job = RolloutJob(-1, scene_for(self.request.tower, [self.request.blocks[b] for b in node.blocks]),
+                             poses, self.settings)
+            verdict, _ = certify(job)
+            if not (self.request.objective == "complete" and node.depth >= self.request.steps):
+                verdict[verdict == 1] = -1
+            done = verdict >= 0
+            if done.any():
+                rows = idx[done]
+                node.stood[rows] = verdict[done]
+                assert node.top is not None
+                stood = verdict[done] == 1
+                node.top[rows] = np.where(stood, tops_of(poses[done], node.sizes), np.nan)
+                node.chunks.append((rows, np.where(stood[:, None, None], poses[done], np.nan)))
+                self.simulated += int(done.sum())
+                self.certified += int(done.sum())
+            if (~done).any():
+                rest.append((key, idx[~done]))
+        return rest
 
     def best_so_far(self) -> dict[str, Any]:
         """The answer as it would be if the search stopped now (anytime)."""

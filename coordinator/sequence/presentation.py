@@ -138,10 +138,11 @@ def sequence_answer(plan: "SequencePlan", stopped: bool = False) -> dict[str, An
     if stopped:
         out.update(_partial_marks(plan))
     out["rollouts"] = plan.simulated
-    out["rollouts_simulated"] = plan.simulated
+    out["rollouts_simulated"] = plan.simulated - plan.certified
     out["search"] = {
         "budget": req.budget,
         "rollouts_search": plan.simulated,
+        "certified": plan.certified,
         "budget_exhausted": plan.exhausted,
         "stopped": stopped,
         "passes": plan.passes_done,
@@ -184,6 +185,7 @@ def format_sequence(answer: dict[str, Any]) -> str:
     srch = answer["search"]
     lines.append(f"  search: {len(srch['passes'])}/{len(srch['passes_planned'])} passes, "
                  f"{srch['rollouts_search']} of {srch['budget']} rollouts"
+                 + (f" ({srch['certified']} certified)" if srch.get("certified") else "")
                  + (" (budget exhausted)" if srch["budget_exhausted"] else "")
                  + f", {answer.get('rollouts_simulated', 0)} simulated with the evidence, "
                  f"{answer.get('backend', '?')}, seed {answer['seed']}, {answer.get('elapsed_s', 0):.2f} s")
