@@ -56,6 +56,7 @@ from .model import (
 
 KEEP_FRACTION = 1.0 / 3.0  # of the children still in the race, kept at each elimination round
 FIRST_PASS_SAMPLES = 16
+FIRST_STEP_WIDTH = 2  # the least beam width at the first step, in every pass
 TIE_SAMPLES = 2  # children whose values differ by at most this many samples' worth (or 5%) count as tied
 
 
@@ -487,10 +488,10 @@ class SequencePlan:
                 if self.best is None:
                     self._note_partial(race[0], look)
                 if look < n:
-                    count = max(width, math.ceil(len(race) * KEEP_FRACTION))
+                    count = max(self._width_at(depth, width), math.ceil(len(race) * KEEP_FRACTION))
                     kept = self._select(race, count, look)
                     race = kept + [k for k in keep if k not in kept]
-            chosen = self._select(race, width, n)
+            chosen = self._select(race, self._width_at(depth, width), n)
             chosen += [k for k in keep if k not in chosen]
             for node in kids:
                 considered.setdefault(node.parent.key, []).append((node, last_look.get(node.key, 0)))  # type: ignore[union-attr]
@@ -508,6 +509,11 @@ class SequencePlan:
         self.considered = considered
         self.passes_done.append({"beam": width, "samples": n, "rollouts_simulated": self.simulated,
                                  "value": self.value(self.best, n)})
+
+    def _width_at(self, depth: int, width: int) -> int:
+        """The beam's width at ``depth``: the pass's, but at least two at the first step (if the request's beam
+        allows): the first step is the one executed, and a first pass one wide would be the greedy's choice."""
+        return max(width, min(FIRST_STEP_WIDTH, self.request.beam)) if depth == 0 else width
 
     def _select(self, race: list[Node], count: int, n: int) -> list[Node]:
         """``count`` of the ranked children ``race`` (judged on samples [0, n)), for the next elimination round or
