@@ -348,3 +348,75 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --- physical causes: a parameter of the world differed from the tower file's nominal ------------------------
+
+PLANK = (0.16, 0.05, 0.02)
+PHYSICAL_CAUSES = ("mass", "com")
+
+
+def _counterweight_tower(cw_mass: float, cw_com_x: float = 0.0) -> tuple[list[dict], float]:
+    """A plank overhanging a base cube to +x, held by a counterweight cube ``cw`` on its -x end; the command
+    (x) near the plank's +x end. Returns the tower's blocks (as seen, exactly) and the command's x."""
+    base = {"name": "base", "size": [CUBE] * 3, "mass": TOWER_MASS, "position": [0.0, 0.0, HALF]}
+    plank = {"name": "plank", "size": list(PLANK), "mass": 0.05,
+             "position": [0.03, 0.0, CUBE + PLANK[2] / 2]}
+    cw = {"name": "cw", "size": [CUBE] * 3, "mass": cw_mass,
+          "position": [-0.025, 0.0, CUBE + PLANK[2] + HALF]}
+    return [base, plank, cw], 0.085
+
+
+def physical_episode(cause: str, ratio: float, *, sigma: float = 0.3, name: str | None = None) -> Planted:
+    """A planted physical cause (``mass``: the counterweight ``cw`` was ``ratio`` x its nominal 0.2 kg; ``com``:
+    its centre of mass sat ``ratio`` x 2 cm towards +x, off its geometric centre), the tower file giving the
+    nominal with an uncertainty ``sigma`` (mass: log-normal; com: metres x 0.1). The placed block (0.1 kg, its
+    own mass uncertain by 10%) is released at the plank's far end: with the nominal it stands, in the planted
+    world it falls. Sensor and actuation noise 1 mm, the release not logged; the table's friction uncertain
+    (a distractor)."""
+    blocks, x = _counterweight_tower(0.2)
+    if cause == "mass":
+        blocks[2]["uncertainty"] = {"mass_rel_sigma": sigma}
+        truth = {"mass_kg": {"cw": 0.2 * ratio}}
+    elif cause == "com":
+        blocks[2]["uncertainty"] = {"com_sigma_m": sigma * 0.1}
+        truth = {"com_offset_m": {"cw": [0.02 * ratio, 0.0, 0.0]}}
+    else:
+        raise ValueError(f"unknown physical cause {cause!r} (known: {', '.join(PHYSICAL_CAUSES)})")
+    blocks[1]["uncertainty"] = {"friction_rel_sigma": 0.2}
+    ep = {"name": name or f"planted-{cause}-{ratio:g}", "tower": {"blocks": blocks, "table": {"friction": 0.5,
+                                                                                          "friction_rel_sigma": 0.2}},
+          "sensor_noise": {"sigma_x_m": 0.001, "sigma_y_m": 0.001, "sigma_yaw_rad": 0.0},
+          "actuation_noise": {"sigma_x_m": 0.001, "sigma_y_m": 0.001, "sigma_yaw_rad": 0.0},
+          "block": {"name": "placed", "size": [CUBE] * 3, "mass": 0.1, "uncertainty": {"mass_rel_sigma": 0.1}},
+          "action": {"x": x, "y": 0.0, "yaw": 0.0}, "outcome": "fell"}
+    return Planted(ep["name"], cause, ep, [f"{cause}:cw"], magnitude_m=ratio,
+                   engines={"truth": truth})  # type: ignore[dict-item]
+
+
+def physical_worlds(p: Planted, engine: Any) -> dict[str, bool]:
+    """The planted world and the world with the cause removed (the nominal), exactly as seen otherwise: whether
+    each fell on ``engine`` (the planted story needs True, False)."""
+    from stackcause.physics import RolloutParameters
+
+    blocks = p.episode["tower"]["blocks"]
+    bodies = tuple(BlockBody(b["name"], tuple(b["size"]), b["mass"], 0.5) for b in blocks) + (
+        BlockBody("placed", (CUBE,) * 3, 0.1, 0.5),)
+    poses = np.zeros((1, len(bodies), 7))
+    for i, b in enumerate(blocks):
+        poses[0, i, :3] = b["position"]
+    poses[0, -1, :3] = [p.episode["action"]["x"], 0.0, CUBE + PLANK[2] + HALF]
+    poses[..., 6] = 1.0
+    truth = p.engines["truth"]
+    nominal = RolloutParameters(mass_kg=np.array([[b.mass_kg for b in bodies]]))
+    if "mass_kg" in truth:
+        planted = RolloutParameters(mass_kg=np.array([[truth["mass_kg"].get(b.name, b.mass_kg) for b in bodies]]))
+    else:
+        com = np.zeros((1, len(bodies), 3))
+        for i, b in enumerate(bodies):
+            com[0, i] = truth["com_offset_m"].get(b.name, [0.0, 0.0, 0.0])
+        planted = RolloutParameters(com_offset_m=com)
+    settings = SimSettings()
+    scene_ = Scene(bodies)
+    return {"planted_fell": bool(engine.simulate(scene_, poses, settings, planted).fell[0]),
+            "nominal_fell": bool(engine.simulate(scene_, poses, settings, nominal).fell[0])}

@@ -77,7 +77,7 @@ def parse_episode(data: Any, limits: Limits, where: str = "episode") -> Episode:
         raise InvalidInput("must be an episode object", field=where)
     try:
         data = check_fields(data, _EPISODE_FIELDS, {"tower", "block", "action", "outcome"}, where)
-        observation = observation_field(data, limits)
+        observation = observation_field(data, limits, allow_physical=True)  # physical explanation variables
         tower = observation.tower
         if tower.n_blocks + 1 > limits.max_blocks:
             raise LimitExceeded(f"with the placed block the world has {tower.n_blocks + 1} blocks; the limit is "

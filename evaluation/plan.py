@@ -35,6 +35,7 @@ from stackcause.tower import Block, Tower
 from . import bayes
 from .baselines import com_choice, random_choice
 from .metrics import choice_difference, comparisons, metrics, prediction_metrics
+from .safe_region import safe_region_measure
 from .model import (GRID_STRATEGIES, PREDICT_QUERY_STREAM, PREDICT_SENSOR_STREAM, PREDICT_TOWER_STREAM,
                     PRIOR_SENSOR_STREAM, PRIOR_TOWER_STREAM, EvalConfig,
                     Episode, World, _u, actuation_draw, draw_episode, draw_tower, executed_poses, handed_on, observe,
@@ -203,6 +204,7 @@ def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int
     records: dict[str, list[dict[str, Any]]] = {s: [] for s in cfg.strategies}
     skipped = []
     initial = []
+    first: dict[int, tuple[Tower, Block]] = {}  # the true tower and block of each episode's first step
     for e in range(cfg.episodes):
         episode = draw_episode(cfg, e)
         start = settle_in_world(world, episode)
@@ -211,6 +213,7 @@ def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int
         if start is None:
             skipped.append(e)
             continue
+        first[e] = (start, episode.blocks[0])
         for s in cfg.strategies:
             rec = run_episode(cfg, model, world, s, episode, start, keep_answers=e < examples)
             records[s].append(rec)
@@ -228,6 +231,8 @@ def run_evaluation(cfg: EvalConfig, model: Model, world: World, *, examples: int
         "comparisons": comparisons(records),
         "centroid_vs_argmax": (choice_difference(records["centroid"], records["argmax"])
                                if "centroid" in records and "argmax" in records else None),
+        "safe_region": (safe_region_measure(first, records)
+                        if "centroid" in records and "argmax" in records else None),
         "records": records,
         "predictions": predictions,
         "prediction_metrics": prediction_metrics(predictions) if predictions else None,

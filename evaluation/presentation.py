@@ -23,6 +23,7 @@ def format_results(results: dict[str, Any]) -> str:
         metrics_table(results["metrics"]),
         *([comparisons_table(results["comparisons"])] if results.get("comparisons") else []),
         *([prediction_line(results)] if results.get("prediction_metrics") else []),
+        *(safe_region_lines(results["safe_region"])[2:3] if (results.get("safe_region") or {}).get("episodes") else []),
         f"{results['world_rollouts']} world rollouts; {results['elapsed_s']:.1f} s"
         + (f"; skipped episodes (initial tower fell in the world): {results['skipped_episodes']}" if results["skipped_episodes"] else ""),
     ]
@@ -280,6 +281,8 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
                f"{c['share_over_5mm']:.0%} over 5 mm. Where they differ by over 1 mm: only the centroid's placement "
                f"stood {w['only_first_stood']} times, only argmax's {w['only_second_stood']}, both {w['both_stood']}, "
                f"neither {w['neither']}.", ""]
+    if results.get("safe_region") and results["safe_region"].get("episodes"):
+        md += safe_region_lines(results["safe_region"])
     if pm:
         md += ["## Stability prediction", "",
                f"{pm['towers']} towers of {cfg['blocks'][0]}..{cfg['blocks'][1]} blocks drawn like the episodes' but with "
@@ -333,3 +336,19 @@ def write_report(results: dict[str, Any], out: str | Path, sweep: Sequence[dict[
                    f"{st['rollouts']} rollouts, world: **{st['outcome']}**.", "", f"![{name}]({name})", ""]
     (out / "report.md").write_text("\n".join(md))
     return out / "report.md"
+
+
+def safe_region_lines(sr: dict[str, Any]) -> list[str]:
+    """The report's paragraph on the exact safe region of the first placements (evaluation/safe_region.py)."""
+    r, c, a = sr["region"], sr["centroid"], sr["argmax"]
+    return ["## The exact safe region of the first placement", "",
+            f"Over {sr['episodes']} episodes, the true tower's exact safe region (static oracle, no noise) covers a "
+            f"median {r['median_share']:.0%} of the top face; its centroid has a median static margin of "
+            f"{r['median_centroid_margin_mm']:.1f} mm against {r['median_deepest_margin_mm']:.1f} mm at its deepest "
+            f"point (centroid outside the region: {r['centroid_outside']}, within 2 mm of its edge: "
+            f"{r['centroid_within_2mm_of_edge']}). Commanded first positions on the true tower: threshold-centroid "
+            f"median margin {c['median_margin_mm']:.1f} mm (outside {c['outside']}, within 2 mm {c['within_2mm_of_edge']}), "
+            f"argmax {a['median_margin_mm']:.1f} mm (outside {a['outside']}, within 2 mm {a['within_2mm_of_edge']}); "
+            f"argmax deeper in {sr['argmax_deeper_than_centroid']}, shallower in {sr['argmax_shallower_than_centroid']}. "
+            f"First placements that stood: centroid {c['first_placement_stood']}, argmax {a['first_placement_stood']}.",
+            ""]

@@ -918,6 +918,7 @@ def _evaluation_mismatch(args: argparse.Namespace) -> dict[str, Any]:
                                                        ("friction_rel_sigma", args.model_friction_sigma),
                                                        ("com_sigma_m", args.model_com_sigma)) if value)
     return dict(model_sensor_scale=args.model_sensor_scale, perception_bias_m=args.perception_bias,
+                yaw_offset_rad=args.yaw_offset,
                 world_mass_error=args.world_mass_error, world_friction_error=args.world_friction_error,
                 model_prior=args.model_prior, prior_towers=args.prior_towers, calibration_towers=args.prior_towers,
                 model_physical=physical,
@@ -926,6 +927,9 @@ def _evaluation_mismatch(args: argparse.Namespace) -> dict[str, Any]:
 
 def _add_evaluation_mismatch_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model mismatch, priors, ensembles (docs/evaluation.md)")
+    g.add_argument("--yaw-offset", type=float, default=0.05, metavar="RAD",
+                   help="initial towers: each block's yaw uniform in +-RAD (default 0.05; 0.8: yawed supports, "
+                        "wedge-shaped safe regions where the threshold-centroid and argmax part)")
     g.add_argument("--model-sensor-scale", type=float, default=1.0, metavar="X",
                    help="the model is told the sensor sigma times X (0.5, 2: mis-specified noise; default 1)")
     g.add_argument("--perception-bias", type=float, default=0.0, metavar="METRES",

@@ -19,6 +19,12 @@ worlds, exactly (docs/explain.md has the same table):
   block it supports, directly or through others, moves by the same shift, and so
   does the release when the placed block lands on one of them. No contrast world
   takes a block out from under its load.
+- physical parameters, where the tower (or the placed block) sets uncertainty: ``mass:<k>``,
+  ``friction:<k>`` (block k's, log-normal prior), ``com:<k>`` (its centre of mass in its own frame) and
+  ``table-friction``: the contrast value is the prior's nominal (the file's mass or friction, the geometric
+  centre, the table's coefficient), every pose and every other draw unchanged. The deviation of a mass or
+  friction is its log ratio to the nominal (in column 0: scaling it scales the ratio geometrically); of a
+  centre of mass, its offset (x, y, z in the block's frame, metres).
 """
 
 from __future__ import annotations
@@ -26,8 +32,8 @@ from __future__ import annotations
 import numpy as np
 
 from stackcause import geometry
-from stackcause.noise import perturb_poses
-from stackcause.physics import BlockBody, Scene
+from stackcause.noise import PhysicalPrior, perturb_poses
+from stackcause.physics import BlockBody, RolloutParameters, Scene
 from stackcause.tower import Tower
 
 from ..episodes import Episode
@@ -74,6 +80,31 @@ def loads_of(supports: list[list[int]]) -> list[list[int]]:
     return [sorted(s) for s in out]
 
 
+PHYSICAL_KINDS = ("mass", "friction", "com")
+TABLE_FRICTION = "table-friction"
+
+
+def physical_prior(ep: Episode) -> PhysicalPrior:
+    """The prior over the world's physical parameters: the tower's blocks, then the placed block, and the table."""
+    tower = ep.tower
+    return PhysicalPrior(tuple(b.uncertainty for b in tower.blocks) + (ep.block.uncertainty,), tower.table_friction,
+                         tower.table_friction_rel_sigma)
+
+
+def physical_variables(ep: Episode) -> dict[str, tuple[str, int | None]]:
+    """The physical explanation variables the episode's prior makes uncertain: name -> (kind, body index)."""
+    out: dict[str, tuple[str, int | None]] = {}
+    bodies = list(ep.tower.blocks) + [ep.block]
+    for i, b in enumerate(bodies):
+        u = b.uncertainty
+        for kind, sigma in (("mass", u.mass_rel_sigma), ("friction", u.friction_rel_sigma), ("com", u.com_sigma_m)):
+            if sigma > 0:
+                out[f"{kind}:{b.name}"] = (kind, i)
+    if ep.tower.table_friction is not None and ep.tower.table_friction_rel_sigma > 0:
+        out[TABLE_FRICTION] = ("table", None)
+    return out
+
+
 def variable_names(ep: Episode) -> list[str]:
     """The explanation variables of an episode, in the order the answer lists them before ranking."""
     names = ["actuation", "sensor", "action"]
@@ -82,7 +113,7 @@ def variable_names(ep: Episode) -> list[str]:
     for i, under in enumerate(supports_of(ep.tower)):
         if under:
             names.append(f"block:{ep.tower.blocks[i].name}")
-    return names
+    return names + list(physical_variables(ep))
 
 
 class Model:
@@ -111,7 +142,59 @@ class Model:
         self.loads = loads_of(self.supports)
         self.block_vars = {f"block:{tower.blocks[i].name}": i for i, u in enumerate(self.supports) if u}
         self.perception_vars = {f"perception:{b.name}": i for i, b in enumerate(tower.blocks)}
+        self.physical_vars = physical_variables(ep)
+        self.prior = physical_prior(ep)
+        self.nominal_masses = np.array([b.mass_kg for b in self.scene.bodies])
+        self.nominal_frictions = np.array([b.friction for b in self.scene.bodies])
         self.draws = ExogenousDraws(ep, seed)
+
+    # physical parameters
+
+    def parameters(self, g: np.ndarray, var: str | None = None, value: np.ndarray | None = None,
+                   bodies: int | None = None) -> RolloutParameters | None:
+        """The physical parameters of samples ``g`` (their own streams, mass / friction / com / table-friction
+        at index g), with physical variable ``var`` set to deviation ``value`` (N, 3) from its nominal; None when
+        the episode sets no uncertainty. ``bodies``: the first so many bodies (the tower alone: n)."""
+        if self.prior.is_zero:
+            return None
+        g = np.asarray(g)
+        p = self.prior.draw(self.seed, g, self.nominal_masses, self.nominal_frictions, self.sizes)
+        fields = {f: getattr(p, f) for f in RolloutParameters.FIELDS}
+        if var in self.physical_vars:
+            kind, i = self.physical_vars[var]
+            assert value is not None
+            N = len(g)
+            if kind == "table":
+                fields["table_friction"] = self.prior.table_friction * np.exp(value[:, 0])
+            elif kind == "com":
+                com = fields["com_offset_m"]
+                com = np.zeros((N, len(self.nominal_masses), 3)) if com is None else com.copy()
+                com[:, i] = value
+                fields["com_offset_m"] = com
+            else:
+                name, nominal = ("mass_kg", self.nominal_masses) if kind == "mass" else ("friction", self.nominal_frictions)
+                arr = fields[name]
+                arr = np.broadcast_to(nominal, (N, len(nominal))).copy() if arr is None else arr.copy()
+                arr[:, i] = nominal[i] * np.exp(value[:, 0])
+                fields[name] = arr
+        if bodies is not None:
+            fields = {k: (v[:, :bodies] if v is not None and k != "table_friction" else v) for k, v in fields.items()}
+        return RolloutParameters(**fields)
+
+    def physical_deviation(self, var: str, g: np.ndarray) -> np.ndarray:
+        """(N, 3): the drawn value of physical variable ``var`` relative to its nominal (module docstring)."""
+        kind, i = self.physical_vars[var]
+        p = self.prior.draw(self.seed, np.asarray(g), self.nominal_masses, self.nominal_frictions, self.sizes)
+        dev = np.zeros((len(g), 3))
+        if kind == "table":
+            dev[:, 0] = np.log(p.table_friction / self.prior.table_friction)
+        elif kind == "com":
+            dev[:] = p.com_offset_m[:, i]
+        elif kind == "mass":
+            dev[:, 0] = np.log(p.mass_kg[:, i] / self.nominal_masses[i])
+        else:
+            dev[:, 0] = np.log(p.friction[:, i] / self.nominal_frictions[i])
+        return dev
 
     # exogenous draws
 
@@ -149,7 +232,7 @@ class Model:
             return self.ep.sensor_noise.is_zero
         if var == "action":
             return not np.any(self.command - self.centred)
-        return False
+        return False  # a block's offset; a physical variable (listed only when its prior is uncertain)
 
     # worlds
 
@@ -220,6 +303,8 @@ class Model:
 
     def deviations(self, var: str, g: np.ndarray, posterior: bool) -> np.ndarray:
         g = np.asarray(g)
+        if var in self.physical_vars:
+            return self.physical_deviation(var, g)
         return self.deviation(var, self.sensor_offsets(g), self.actuation(g, posterior))
 
     def support_face(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -121,8 +121,15 @@ class ExplainPlan:
     # -- job bookkeeping ----------------------------------------------------------
 
     def _world(self, name: str, var: Any, g: np.ndarray, poses: np.ndarray, settings: SimSettings,
-               values: np.ndarray | None = None, scene: Scene | None = None) -> list[RolloutJob]:
+               values: np.ndarray | None = None, scene: Scene | None = None,
+               physical: tuple[str, np.ndarray] | None = None) -> list[RolloutJob]:
+        """Jobs of one world. Each rollout's physical parameters are those of its sample (the episode's prior,
+        none without uncertainty); ``physical`` = (variable, deviation) sets one of them (a physical variable's
+        contrast or abducted value); ``scene`` the tower alone takes its first n bodies' parameters."""
         key = (name, var)
+        pvar, pvalue = physical if physical is not None else (None, None)
+        params = self.model.parameters(np.asarray(g), pvar, pvalue,
+                                       bodies=None if scene is None else len(scene.bodies))
         self.g[key] = np.asarray(g)
         self.fell[key] = np.zeros(len(g), dtype=bool)
         if values is not None:
@@ -133,7 +140,8 @@ class ExplainPlan:
         for chunk in sample_chunks(len(g), self.job_rollouts):
             jobs.append(RolloutJob(self._keys, scene or self.model.scene, poses[chunk], settings,
                                    tag=WorldTag(name, None if isinstance(var, tuple) else var,
-                                                tuple(int(c) for c in chunk), var[1] if isinstance(var, tuple) else None)))
+                                                tuple(int(c) for c in chunk), var[1] if isinstance(var, tuple) else None),
+                                   parameters=None if params is None else params.rows(np.asarray(chunk))))
             self._pending.add(self._keys)
             self._keys += 1
             self._planned += len(chunk)
@@ -146,7 +154,8 @@ class ExplainPlan:
         prior = PRIOR_BASE + np.arange(req.contrast_samples)
         for var in self.contrasted:
             zero = np.zeros((len(prior), 3))
-            jobs += self._world("contrast", var, prior, m.poses(prior, posterior=False, var=var, value=zero), req.settings)
+            jobs += self._world("contrast", var, prior, m.poses(prior, posterior=False, var=var, value=zero), req.settings,
+                                physical=(var, zero))
         grid_g = PRIOR_BASE + np.arange(req.grid_samples)
         for c, cmd in enumerate(self.grid_commands):
             jobs += self._world("grid", ("grid", c), grid_g, m.poses(grid_g, posterior=False, action=cmd), req.settings)
@@ -263,7 +272,8 @@ class ExplainPlan:
             jobs += self._start_redecisions(acc)
         for var in self.contrasted:
             zero = np.zeros((len(acc), 3))
-            jobs += self._world("necessity", var, acc, m.poses(acc, posterior=True, var=var, value=zero), req.settings)
+            jobs += self._world("necessity", var, acc, m.poses(acc, posterior=True, var=var, value=zero), req.settings,
+                                physical=(var, zero))
             contrast_fell = self.fell[("contrast", var)]
             # prior worlds (whose tower stood before the placement) with the opposite outcome at x'
             flipped = np.flatnonzero((contrast_fell != self.y) & self._stood_before("prior", len(contrast_fell)))
@@ -272,7 +282,7 @@ class ExplainPlan:
                 partner = acc[flipped % len(acc)]
                 values = m.deviations(var, partner, posterior=True)
                 jobs += self._world("sufficiency", var, g, m.poses(g, posterior=False, var=var, value=values),
-                                    req.settings, values=values)
+                                    req.settings, values=values, physical=(var, values))
                 self.values[("sufficiency_pos", var)] = flipped
         return Step(jobs=jobs) if jobs else self._next_phase()
 
@@ -316,8 +326,9 @@ class ExplainPlan:
         for var, f in self.flip.items():
             mid = 0.5 * (f["lo"] + f["hi"])
             f["mid"] = mid
-            poses = self.model.poses(f["g"], posterior=True, var=var, value=f["dev"] * mid[:, None])
-            jobs += self._world("flip", var, f["g"], poses, self.request.settings)
+            value = f["dev"] * mid[:, None]
+            poses = self.model.poses(f["g"], posterior=True, var=var, value=value)
+            jobs += self._world("flip", var, f["g"], poses, self.request.settings, physical=(var, value))
         return jobs
 
     def _flip_round_done(self) -> Step | None:
@@ -348,7 +359,8 @@ class ExplainPlan:
         self.picture_initial = {"factual": m.poses(g, posterior=True)[0],
                                 "counterfactual": m.poses(g, posterior=True, var=top, value=np.zeros((1, 3)))[0]}
         jobs = self._world("picture", ("picture", 0), g, self.picture_initial["factual"][None], settings)
-        jobs += self._world("picture", ("picture", 1), g, self.picture_initial["counterfactual"][None], settings)
+        jobs += self._world("picture", ("picture", 1), g, self.picture_initial["counterfactual"][None], settings,
+                            physical=(top, np.zeros((1, 3))))
         return jobs
 
     # -- the answer -----------------------------------------------------------------
@@ -408,7 +420,7 @@ class ExplainPlan:
         for var in self.variables:
             est = self._estimates(var)
             dev = m.deviations(var, self.acc, posterior=True)
-            causes.append({"variable": var, "label": label(var), **est, "value": deviation_summary(dev),
+            causes.append({"variable": var, "label": label(var), **est, "value": deviation_summary(dev, var),
                            "nominal": nominal(var)})
         causes.sort(key=rank_key)
         return causes
@@ -485,6 +497,12 @@ class ExplainPlan:
         threshold = 0.5 * (f["lo"] + f["hi"])
         at = threshold * mag  # the largest deviation that still flips the outcome
         change = (1 - threshold) * mag
+        if var in self.model.physical_vars and self.model.physical_vars[var][0] != "com":
+            # a mass or friction: its deviation is a log ratio, so the flip point is a ratio to the nominal
+            return {"samples": int(len(mag)), "rounds": self.flip_round, "scale": quantiles(threshold),
+                    "flips_at_ratio": quantiles(np.exp(threshold * f["dev"][:, 0])),
+                    "meaning": "scale the abducted log ratio towards the nominal: the outcome flips once the ratio to "
+                    "the nominal is past flips_at_ratio (median and 10-90% over samples)"}
         return {
             "samples": int(len(mag)),
             "rounds": self.flip_round,

@@ -9,6 +9,7 @@ from stackcause.errors import InvalidInput
 from stackcause.physics import SimSettings
 
 from ..episodes import Episode, parse_episode
+from .model import physical_prior
 from ..requests import MAX_SEED, Limits, backend_field, bool_field, check_fields, float_field, int_field, settings_field
 from .model import variable_names
 from .policy import RedecideOptions, parse_redecide
@@ -53,6 +54,10 @@ def parse_explain(data: Any, limits: Limits) -> ExplainRequest:
     samples = int_field(data, "samples", 1000, 1, limits.max_explain_samples, limit_name="max_explain_samples")
     variables = data.get("variables")
     redecide = parse_redecide(data, limits)
+    if redecide is not None and not physical_prior(episode).is_zero:
+        raise InvalidInput("the robot deciding again (redecide) runs placement queries, which do not take physical "
+                           "uncertainty yet; leave out redecide or the tower's 'uncertainty' / 'table'",
+                           field="redecide")
     if variables is not None:
         known = variable_names(episode) + (["sensor_redecided"] if redecide else [])
         if not isinstance(variables, list) or not variables or not all(isinstance(v, str) for v in variables):

@@ -24,7 +24,22 @@ def quantiles(x: np.ndarray) -> dict[str, float]:
 
 
 
-def deviation_summary(dev: np.ndarray) -> dict[str, Any]:
+PHYSICAL_PREFIXES = ("mass:", "friction:", "com:")
+
+
+def is_physical(var: str) -> bool:
+    return var.startswith(PHYSICAL_PREFIXES) or var == "table-friction"
+
+
+def deviation_summary(dev: np.ndarray, var: str = "") -> dict[str, Any]:
+    if is_physical(var) and not var.startswith("com:"):
+        ratio = np.exp(dev[:, 0])  # a mass or friction: its ratio to the nominal
+        return {"mean": [float(v) for v in dev.mean(axis=0)],
+                "ci": [[float(v) for v in np.quantile(dev, 0.025, axis=0)], [float(v) for v in np.quantile(dev, 0.975, axis=0)]],
+                "ratio": {"median": float(np.median(ratio)), "ci": [float(np.quantile(ratio, 0.025)),
+                                                                     float(np.quantile(ratio, 0.975))]},
+                "magnitude_m": {"mean": 0.0, "ci": [0.0, 0.0]},
+                "units": ["log ratio to the nominal", "-", "-"]}
     mag = np.linalg.norm(dev[:, :2], axis=1)
     return {
         "mean": [float(v) for v in dev.mean(axis=0)],
@@ -52,6 +67,12 @@ def label(var: str) -> str:
         return fixed[var]
     if var.startswith("perception:"):
         return f"block {block_name(var)!r} misperceived"
+    if var == "table-friction":
+        return "the table's friction"
+    if var.startswith(("mass:", "friction:")):
+        return f"the {var.split(':')[0]} of block {block_name(var)!r}"
+    if var.startswith("com:"):
+        return f"the centre of mass of block {block_name(var)!r}"
     return f"the pose of block {block_name(var)!r} (with its load)"
 
 
@@ -63,6 +84,10 @@ def nominal(var: str) -> str:
         return fixed[var]
     if var.startswith("perception:"):
         return "where it was seen, the rest as it truly was"
+    if var.startswith("com:"):
+        return "the geometric centre"
+    if is_physical(var):
+        return "the nominal value (the tower file's)"
     return "centred over its supports, its load moved with it"
 
 
@@ -83,6 +108,20 @@ def cause_text(cause: dict[str, Any], model: Model) -> str:
     """What the cause was, in this episode (its abducted value), in cm."""
     var = cause["variable"]
     v = cause["value"]
+    if is_physical(var) and "ratio" in v:
+        r = v["ratio"]["median"]
+        what = "the table's friction" if var == "table-friction" else f"block {block_name(var)!r}'s {var.split(':')[0]}"
+        if var.startswith("mass:"):
+            adjective = "lighter" if r < 1 else "heavier"
+            return (f"block {block_name(var)!r} was {adjective} than assumed ({r:.2f} x its nominal mass, "
+                    f"95% of samples {v['ratio']['ci'][0]:.2f}-{v['ratio']['ci'][1]:.2f})")
+        adjective = "more slippery" if r < 1 else "grippier"
+        return (f"{what} was {adjective} than assumed ({r:.2f} x nominal, 95% of samples "
+                f"{v['ratio']['ci'][0]:.2f}-{v['ratio']['ci'][1]:.2f})")
+    if var.startswith("com:"):
+        d = np.array(v["mean"])
+        return (f"block {block_name(var)!r}'s centre of mass sat {np.hypot(*d[:2]) * 1000:.1f} mm off its geometric "
+                f"centre (mean offset {d[0] * 1000:+.1f}, {d[1] * 1000:+.1f} mm in its own frame)")
     # A direction only when the deviations agree on one: a mean offset well below the mean
     # magnitude means the samples scatter around the nominal (e.g. a shaky gripper).
     consistent = np.hypot(*v["mean"][:2]) >= 0.5 * v["magnitude_m"]["mean"]
@@ -113,6 +152,8 @@ def contrast_text(var: str) -> str:
         return "a centred placement"
     if var.startswith("perception:"):
         return f"block {block_name(var)!r} where the robot saw it (the rest as it truly was)"
+    if is_physical(var):
+        return f"{label(var)} at its nominal value"
     return f"block {block_name(var)!r} centred on its support (the blocks it carries moved with it)"
 
 
@@ -125,6 +166,8 @@ def _short(var: str) -> str:
         return "the commanded offset"
     if var.startswith("perception:"):
         return f"the misperception of block {block_name(var)!r}"
+    if is_physical(var):
+        return f"{label(var)} as it was"
     return f"the offset of block {block_name(var)!r}"
 
 
@@ -226,10 +269,16 @@ def format_explanation(answer: dict[str, Any]) -> str:
     ]
     for k, c in enumerate(answer["causes"], 1):
         mag = c["value"]["magnitude_m"]
+        ratio = c["value"].get("ratio")
+        value = (f"x{ratio['median']:.2f} [{ratio['ci'][0]:.2f}, {ratio['ci'][1]:.2f}] vs x1" if ratio else
+                 f"{mag['mean'] * 100:.2f} cm [{mag['ci'][0] * 100:.2f}, {mag['ci'][1] * 100:.2f}] vs 0")
         lines.append(f"  {k:<4d} {c['label'][:44]:44s} {_ci_text(c['pn']):18s} {_ci_text(c['ps']):18s} "
-                     f"{_ci_text(c['pns']):18s} {mag['mean'] * 100:.2f} cm [{mag['ci'][0] * 100:.2f}, "
-                     f"{mag['ci'][1] * 100:.2f}] vs 0 ({c['nominal']})")
-        if c.get("flip"):
+                     f"{_ci_text(c['pns']):18s} {value} ({c['nominal']})")
+        if c.get("flip") and "flips_at_ratio" in c["flip"]:
+            f = c["flip"]
+            lines.append(f"       flips at x{f['flips_at_ratio']['median']:.2f} of the nominal (10-90%: "
+                         f"{f['flips_at_ratio']['p10']:.2f}-{f['flips_at_ratio']['p90']:.2f}, {f['samples']} samples)")
+        elif c.get("flip"):
             f = c["flip"]
             lines.append(f"       flips once below {f['flips_below_m']['median'] * 100:.2f} cm: a change of "
                          f"{f['change_m']['median'] * 100:.2f} cm (10-90%: {f['change_m']['p10'] * 100:.2f}-"
