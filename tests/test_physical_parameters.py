@@ -214,3 +214,77 @@ def test_an_ensemble_runs_the_same_samples_on_both_engines_and_reports_where_the
     assert out["disagreeing_samples"] == len(set(alone["mujoco"]["fell_samples"]) ^ set(alone["pybullet"]["fell_samples"]))
     with pytest.raises(ValueError, match="same samples"):
         compare({"x": {**alone["mujoco"], "seed": 3}, "y": alone["pybullet"]})
+
+
+# --- physical parameters as explanation variables (coordinator/explain) ----------------------------------
+
+
+def _explain(engine, episode: dict, **request):
+    from stackcause.coordinator.explain import ExplainPlan, parse_explain
+    from stackcause.coordinator.local import run_plan
+    from stackcause.coordinator.requests import Limits
+
+    req = {"episode": episode, "samples": 160, "contrast_samples": 60, "grid": 0, "flip_top": 1, "flip_rounds": 3,
+           "seed": 1, **request}
+    return run_plan(ExplainPlan(parse_explain(req, Limits())), engine)
+
+
+def test_explain_names_the_lighter_counterweight_a_planted_physical_cause(engine):
+    from bench.planted import physical_episode, physical_worlds
+
+    p = physical_episode("mass", 0.5)
+    assert physical_worlds(p, engine) == {"planted_fell": True, "nominal_fell": False}
+    answer = _explain(engine, p.episode)
+    assert answer["top_cause"] == "mass:cw"
+    top = answer["causes"][0]
+    assert top["pn"]["value"] >= 0.9 and top["value"]["ratio"]["ci"][1] < 1.0  # lighter than assumed
+    assert "'cw' was lighter than assumed" in answer["summary"]
+    names = {c["variable"] for c in answer["causes"]}
+    assert {"mass:placed", "friction:plank", "table-friction"} <= names  # the other uncertain parameters
+    ranked = {c["variable"]: c for c in answer["causes"]}
+    assert ranked["table-friction"]["pn"]["value"] <= 0.1 and ranked["friction:plank"]["pn"]["value"] <= 0.1
+    flip = top["flip"]["flips_at_ratio"]["median"]
+    assert 0.5 < flip < 0.8  # the static break-even is 0.625 x the nominal
+
+
+def test_explain_names_an_offset_centre_of_mass():
+    from bench.planted import physical_episode
+
+    p = physical_episode("com", 1.0)
+    with create_backend("mujoco") as engine:
+        answer = _explain(engine, p.episode)
+    assert answer["top_cause"] == "com:cw"
+    assert answer["causes"][0]["value"]["mean"][0] > 0.01  # abducted towards +x, the plank's long side
+
+
+def test_physical_variables_are_listed_only_where_the_prior_is_uncertain_and_redecide_is_refused():
+    from bench.planted import physical_episode
+    from stackcause.coordinator.episodes import parse_episode
+    from stackcause.coordinator.explain import parse_explain
+    from stackcause.coordinator.explain.model import variable_names
+    from stackcause.coordinator.requests import Limits
+
+    p = physical_episode("mass", 0.5)
+    names = variable_names(parse_episode(p.episode, Limits()))
+    assert [n for n in names if ":" in n and n.split(":")[0] in ("mass", "friction", "com")] == \
+        ["friction:plank", "mass:cw", "mass:placed"]
+    assert "table-friction" in names and "com:cw" not in names
+    with pytest.raises(InvalidInput) as err:
+        parse_explain({"episode": p.episode, "redecide": {}}, Limits())
+    assert err.value.field == "redecide"
+
+
+def test_explain_with_physical_variables_does_not_depend_on_how_jobs_are_cut():
+    from bench.planted import physical_episode
+    from stackcause.coordinator.explain import ExplainPlan, parse_explain
+    from stackcause.coordinator.local import run_plan
+    from stackcause.coordinator.requests import Limits
+
+    p = physical_episode("mass", 0.5)
+    req = parse_explain({"episode": p.episode, "samples": 60, "contrast_samples": 40, "grid": 0, "flip_top": 1,
+                         "flip_rounds": 2, "seed": 3}, Limits())
+    with create_backend("mujoco") as engine:
+        a = run_plan(ExplainPlan(req, job_rollouts=7), engine)
+        b = run_plan(ExplainPlan(req, job_rollouts=64), engine)
+    a.pop("elapsed_s", None), b.pop("elapsed_s", None)
+    assert a == b
