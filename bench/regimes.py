@@ -1,6 +1,7 @@
 """Stability prediction where physics might matter: the model against the static rule, per regime.
 
     .venv/bin/python -m bench.regimes [--towers 100] [--seed 0] [--sensor-sigma 0.001] [--regimes ...] [--json F]
+    .venv/bin/python -m bench.regimes --table F.json ...      (the docs' table from --json files)
 
 The populations are the calibration suites' generators (bench/suites.py, not copied): mixed sizes
 (``mixed``: the mixed-size columns), ``bridges``, ``levels`` (several blocks per level), ``sides`` (bars and
@@ -58,7 +59,36 @@ def row(m: dict) -> str:
             f"sample disagreement {m['sample_disagreement']:.1f}/tower")
 
 
+def markdown_table(files: list[Path]) -> str:
+    """The docs' table: one row per (regime, seed) of the --json files given."""
+    out = ["| regime | seed | towers (stood) | model acc. / Brier | rule on the belief | static rule | calibrated rule | "
+           "oracle on the truth | model - static rule (pts) | model vs static rule (p) | model vs rule on belief (p) | "
+           "samples where simulator and oracle differ (per tower) |", "|" + "---|" * 12]
+    rows = []
+    for f in files:
+        data = json.loads(Path(f).read_text())
+        for res in data["results"]:
+            rows.append((REGIMES.index(res["population"]), res["config"]["seed"], res))
+    for _, seed, res in sorted(rows, key=lambda r: (r[0], r[1])):
+        m = res["metrics"]
+
+        def ab(name: str) -> str:
+            return f"{m[name]['accuracy']:.2f} / {m[name]['brier']:.3f}"
+
+        t, b = m["model_vs_static_rule"], m["model_vs_rule_on_belief"]
+        out.append(f"| {res['population']} | {seed} | {m['towers']} ({m['stood']}) | {ab('model')} | {ab('rule_on_belief')} | "
+                   f"{ab('static_rule')} | {ab('calibrated')} | {ab('oracle_on_truth')} | "
+                   f"{m['lead_over_static_rule'] * 100:+.0f} | {t['model_only']}-{t['other_only']} ({t['p']:.2g}) | "
+                   f"{b['model_only']}-{b['other_only']} ({b['p']:.2g}) | {m['sample_disagreement']:.1f} |")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--table":
+        print(markdown_table([Path(f) for f in argv[1:]]))
+        return 0
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--towers", type=int, default=100)
     p.add_argument("--calibration", type=int, default=60, help="towers the calibrated rule is fitted on")
@@ -99,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                 farm.__exit__(None, None, None)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"command": "python -m bench.regimes " + " ".join(argv or sys.argv[1:]),
+        args.json.write_text(json.dumps({"command": "python -m bench.regimes " + " ".join(argv),
                                          "results": results}, indent=1))
     return 0
 
