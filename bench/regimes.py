@@ -39,11 +39,15 @@ def _rows(regime: str, count: int, seed: int) -> list[suites.SuiteTower]:
     return suites.SUITES[regime](count, seed)
 
 
-def population(regime: str, count: int, calibration: int, seed: int) -> Population:
+def population(regime: str, count: int, calibration: int, seed: int,
+               release_height_m: tuple[float, float] | None = None) -> Population:
     rows = _rows(regime, count, seed)
     cal = _rows(regime, calibration, seed + CALIBRATION_SEED_OFFSET)
-    return Population(regime, [r.tower for r in rows], [r.tower for r in cal],
-                      release=Release() if regime in DROPS else None, labels=[r.label for r in rows])
+    release = None
+    if regime in DROPS:
+        release = Release() if release_height_m is None else Release(height_m=tuple(release_height_m))  # type: ignore[arg-type]
+    return Population(regime, [r.tower for r in rows], [r.tower for r in cal], release=release,
+                      labels=[r.label for r in rows])
 
 
 def row(m: dict) -> str:
@@ -62,8 +66,8 @@ def row(m: dict) -> str:
 def markdown_table(files: list[Path]) -> str:
     """The docs' table: one row per (regime, seed) of the --json files given."""
     out = ["| regime | seed | towers (stood) | model acc. / Brier | rule on the belief | static rule | calibrated rule | "
-           "oracle on the truth | model - static rule (pts) | model vs static rule (p) | model vs rule on belief (p) | "
-           "samples where simulator and oracle differ (per tower) |", "|" + "---|" * 12]
+           "oracle on the truth | constant (majority / base rate) | model - static rule (pts) | model vs static rule (p) | model vs rule on belief (p) | "
+           "samples where simulator and oracle differ (per tower) |", "|" + "---|" * 13]
     rows = []
     for f in files:
         data = json.loads(Path(f).read_text())
@@ -76,8 +80,12 @@ def markdown_table(files: list[Path]) -> str:
             return f"{m[name]['accuracy']:.2f} / {m[name]['brier']:.3f}"
 
         t, b = m["model_vs_static_rule"], m["model_vs_rule_on_belief"]
-        out.append(f"| {res['population']} | {seed} | {m['towers']} ({m['stood']}) | {ab('model')} | {ab('rule_on_belief')} | "
+        rate = m["stood"] / m["towers"]
+        name = res["population"] + (f" ({res['release']['height_m'][0] * 1000:g}-{res['release']['height_m'][1] * 1000:g} mm)"
+                                    if res.get("release") else "")
+        out.append(f"| {name} | {seed} | {m['towers']} ({m['stood']}) | {ab('model')} | {ab('rule_on_belief')} | "
                    f"{ab('static_rule')} | {ab('calibrated')} | {ab('oracle_on_truth')} | "
+                   f"{max(rate, 1 - rate):.2f} / {rate * (1 - rate):.3f} | "
                    f"{m['lead_over_static_rule'] * 100:+.0f} | {t['model_only']}-{t['other_only']} ({t['p']:.2g}) | "
                    f"{b['model_only']}-{b['other_only']} ({b['p']:.2g}) | {m['sample_disagreement']:.1f} |")
     return "\n".join(out)
@@ -99,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model-backend", default="mujoco")
     p.add_argument("--world-backend", default="pybullet")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--release-height", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="drops: the release height uniform in LO..HI metres (default 0.005 0.03)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     cfg = RegimeConfig(sensor_sigma_m=args.sensor_sigma, samples=args.samples, seed=args.seed,
@@ -117,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{args.samples} samples, model {args.model_backend}, world {args.world_backend}", flush=True)
             for regime in args.regimes:
                 began = time.monotonic()
-                pop = population(regime, args.towers, args.calibration, args.seed)
+                pop = population(regime, args.towers, args.calibration, args.seed, args.release_height)
                 res = run_regime(cfg, pop, world, model=client, model_engine=engine, log=say)
                 res["elapsed_s"] = time.monotonic() - began
                 results.append(res)
