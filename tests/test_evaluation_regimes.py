@@ -15,7 +15,7 @@ from stackcause.backends import create_backend
 from stackcause.coordinator.embedded import EmbeddedFarm
 from stackcause.evaluation import EvalConfig, draw_episode
 from stackcause.evaluation.baselines import com_margins, support_grid
-from stackcause.evaluation.regimes import (Population, RegimeConfig, Release, belief_samples, drop_settings,
+from stackcause.evaluation.regimes import (Population, RegimeConfig, belief_samples, drop_settings,
                                            fit_logistic_multi, logistic, observe, regime_metrics, released,
                                            run_regime, static_verdicts)
 from stackcause.evaluation.safe_region import commanded_margin, exact_region, safe_region_measure
