@@ -130,7 +130,7 @@ def observation_field(data: dict[str, Any], limits: Limits, name: str = "tower",
     """The observed tower ``data[name]``, checked, counted, then conditioned
     (:func:`stackcause.conditioning.condition_observation`) with the request's
     ``conditioning`` tolerances. A tower that sets physical uncertainty (blocks' ``uncertainty``, ``table``)
-    is refused unless the query honours it (``allow_physical``: stability queries so far), never ignored."""
+    is refused unless the query honours it (``allow_physical``: stability and explain queries so far), never ignored."""
     raw = data.get(name)
     blocks = raw.get("blocks") if isinstance(raw, dict) else None
     if isinstance(blocks, list) and len(blocks) > limits.max_blocks:  # before any geometry
@@ -142,7 +142,7 @@ def observation_field(data: dict[str, Any], limits: Limits, name: str = "tower",
     tower = parse_tower(raw, field=name, check_physics=False)
     if not allow_physical and not tower.physical_prior.is_zero:
         raise InvalidInput("sets physical uncertainty (blocks' 'uncertainty' or 'table'), which only stability "
-                           "queries take so far", field=name)
+                           "and explain queries take so far", field=name)
     return condition_observation(tower, Tolerances.from_dict(data.get("conditioning")), field=f"{name}.blocks")
 
 
