@@ -92,9 +92,11 @@ def staircase(n: int = 5, margin_m: float = STAIRCASE_MARGIN_M, width_m: float =
                         "position": [step * k, 0.0, width_m / 2 + width_m * k]} for k in range(n)]}
 
 
-def cli_floor(tower_file: str, block_file: str, backend, seed: int = 0) -> tuple[float, int, dict]:
+def cli_floor(tower_file: str, block_file: str, backend, seed: int = 0,
+              physics_only: bool = False) -> tuple[float, int, dict]:
     """The physics floor of what ``stackcause place`` simulates: the same plan in-process, its sent jobs recorded,
-    then those jobs alone on the backend (one core), divided by two (the farm's two cores)."""
+    then those jobs alone on the backend (one core), divided by two (the farm's two cores). ``physics_only``: the
+    same decision with certification off (every outcome simulated), the floor the command would face without it."""
     import json as _json
 
     from stackcause.coordinator.queries import PLANNERS
@@ -102,6 +104,8 @@ def cli_floor(tower_file: str, block_file: str, backend, seed: int = 0) -> tuple
     req = {"tower": _json.load(open(tower_file)), "block": _json.load(open(block_file)),
            "sensor_noise": {"sigma_x_m": 0.002, "sigma_y_m": 0.002},
            "actuation_noise": {"sigma_x_m": 0.003, "sigma_y_m": 0.003}, "seed": seed}
+    if physics_only:
+        req["physics_only"] = True
     jobs = []
     real = backend.simulate
 
@@ -155,10 +159,13 @@ def cli_bench(repeats: int, seed: int = 0) -> list[dict]:
           "against the physics floor of the rollouts it simulated (2 cores)", flush=True)
     with create_backend("mujoco") as backend:
         for name, tower_file in towers.items():
-            cold, first, warm, floors = [], [], [], []
+            cold, first, warm, floors, po_floors = [], [], [], [], []
             for _ in range(repeats):
                 floor, simulated, ref = cli_floor(tower_file, "examples/block.json", backend, seed)
                 floors.append(floor)
+                po_floor, _, po_ref = cli_floor(tower_file, "examples/block.json", backend, seed, physics_only=True)
+                po_floors.append(po_floor)
+                assert po_ref["chosen"] == ref["chosen"], "certified and physics-only decisions differ"
                 w, a = place(tower_file, "--cold")
                 cold.append(w)
                 wait_farm_gone()
@@ -174,11 +181,14 @@ def cli_bench(repeats: int, seed: int = 0) -> list[dict]:
                    "first_use_s": med(first), "warm_s": med(warm),
                    "cold_over_floor": med(c / f for c, f in zip(cold, floors)),
                    "first_use_over_floor": med(c / f for c, f in zip(first, floors)),
-                   "warm_over_floor": med(c / f for c, f in zip(warm, floors)), "repeats": repeats}
+                   "warm_over_floor": med(c / f for c, f in zip(warm, floors)),
+                   "physics_only_floor_s": med(po_floors),
+                   "warm_over_physics_only_floor": med(c / f for c, f in zip(warm, po_floors)), "repeats": repeats}
             rows.append(row)
             print(f"  {name}: {simulated} rollouts simulated; floor {row['floor_s']:.2f} s; cold {row['cold_s']:.2f} s "
                   f"({row['cold_over_floor']:.1f}x); first use {row['first_use_s']:.2f} s ({row['first_use_over_floor']:.1f}x); "
-                  f"warm {row['warm_s']:.2f} s ({row['warm_over_floor']:.1f}x)", flush=True)
+                  f"warm {row['warm_s']:.2f} s ({row['warm_over_floor']:.1f}x); physics-only floor of the same decision "
+                  f"{row['physics_only_floor_s']:.2f} s (warm {row['warm_over_physics_only_floor']:.2f}x of it)", flush=True)
     wait_farm_gone()
     return rows
 
