@@ -28,6 +28,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from typing import IO, Any, Sequence
 
@@ -87,6 +88,9 @@ class EmbeddedFarm:
         self.service: CoordinatorService | None = None
         self.processes: list[subprocess.Popen[bytes]] = []
         self._stderr: dict[int, IO[bytes]] = {}  # pid -> the file its stderr goes to (quiet mode)
+        self.lost_workers: list[dict[str, Any]] = []  # local workers that exited while the farm was open
+        self._closing = threading.Event()
+        self._watcher: threading.Thread | None = None
 
     def __enter__(self) -> "EmbeddedFarm":
         import zenoh
@@ -105,10 +109,29 @@ class EmbeddedFarm:
             for _ in range(self.n_workers):
                 self.add_worker()
             self._wait_for_workers()
+            self._watcher = threading.Thread(target=self._watch_workers, name="stackcause-farm-watch", daemon=True)
+            self._watcher.start()
         except BaseException:
             self.__exit__(None, None, None)
             raise
         return self
+
+    def _watch_workers(self, interval_s: float = 0.2) -> None:
+        """Say so when a local worker process ends while the farm is open, joined or not (a farm entered with
+        ``ready_workers`` below its count runs while the rest start, and one of them may fail to): a warning on
+        stderr with its exit code and the end of its stderr, and an entry in :attr:`lost_workers`. The farm keeps
+        serving on the workers it has; answers do not depend on how many there are."""
+        reported: set[int] = set()
+        while not self._closing.wait(interval_s):
+            for proc in list(self.processes):
+                code = proc.poll()
+                if code is None or proc.pid in reported or self._closing.is_set():
+                    continue
+                reported.add(proc.pid)
+                live = sum(p.poll() is None for p in self.processes)
+                self.lost_workers.append({"pid": proc.pid, "exit_code": code, "live_workers": live})
+                print(f"stackcause: warning: local worker {proc.pid} exited (exit code {code}); the farm goes on "
+                      f"with {live} of {len(self.processes)}" + self._stderr_tail(proc), file=sys.stderr, flush=True)
 
     def _wait_for_workers(self) -> None:
         """Until ``ready_workers`` (every worker unless asked) have joined; a worker that exits first ends the wait
@@ -149,6 +172,10 @@ class EmbeddedFarm:
         return proc
 
     def __exit__(self, *exc: object) -> None:
+        self._closing.set()
+        if self._watcher is not None:
+            self._watcher.join()
+            self._watcher = None
         for proc in self.processes:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)

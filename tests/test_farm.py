@@ -365,3 +365,20 @@ def _alive(pid: int) -> bool:
             return fh.read().split()[2] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_a_local_worker_that_fails_after_the_farm_is_open_is_reported_and_the_farm_goes_on(capfd):
+    # a farm entered at its first worker runs while the rest start; one that fails then must not vanish unsaid
+    request = {"tower": column([0, 0.01, 0.018, 0.012, 0.0]).to_dict(), **NOISY5}
+    with EmbeddedFarm(workers=1, backend="mujoco") as f, Client(f.endpoint, timeout_s=120) as c:
+        bad = f.add_worker(backend="no-such-backend")
+        assert bad.wait(60) != 0
+        deadline = time.monotonic() + 10
+        while not f.lost_workers and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [w["pid"] for w in f.lost_workers] == [bad.pid]
+        assert f.lost_workers[0]["exit_code"] == bad.returncode and f.lost_workers[0]["live_workers"] == 1
+        answer = c.query("stability", request)  # still serving on the worker it has
+    assert f"local worker {bad.pid} exited" in capfd.readouterr().err
+    assert f.lost_workers == [{"pid": bad.pid, "exit_code": bad.returncode, "live_workers": 1}]  # not again at exit
+    same_estimate(answer, in_process(request))
