@@ -265,30 +265,6 @@ def separation(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
     return depth, np.stack([ux_best, uy_best], axis=-1)
 
 
-def _separation_vector_form(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
-                            with_direction: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """:func:`separation` as it was written before (vectors and reductions): the tests' reference."""
-    d = np.asarray(c1, dtype=float) - np.asarray(c2, dtype=float)
-    depth = np.full(d.shape[:-1], np.inf)
-    direction = np.zeros(d.shape)
-    direction[..., 0] = 1.0
-    for axes in (a1, a2):
-        for k in range(2):
-            axis = axes[..., k, :]
-            norm = np.linalg.norm(axis, axis=-1)
-            u = axis / np.where(norm > 0, norm, 1.0)[..., None]
-            r1 = np.abs(np.sum(a1[..., 0, :] * u, -1)) + np.abs(np.sum(a1[..., 1, :] * u, -1))
-            r2 = np.abs(np.sum(a2[..., 0, :] * u, -1)) + np.abs(np.sum(a2[..., 1, :] * u, -1))
-            along = np.sum(d * u, -1)
-            overlap = r1 + r2 - np.abs(along)
-            if not with_direction:
-                depth = np.minimum(depth, overlap)
-                continue
-            better = (overlap < depth) & (norm > 0)
-            depth = np.where(better, overlap, depth)
-            direction = np.where(better[..., None], np.where((along >= 0)[..., None], u, -u), direction)
-    return depth, (direction if with_direction else None)
-
 
 def polygon_clip(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
     """Intersection of two convex counter-clockwise polygons (Sutherland-Hodgman)."""

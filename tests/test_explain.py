@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import json
-import random
 
 import numpy as np
 import pytest
@@ -22,6 +21,8 @@ from stackcause.coordinator.requests import Limits
 from stackcause import Client
 from stackcause.backends import create_backend
 from stackcause.errors import ContradictoryEvidence, InvalidInput, LimitExceeded
+
+from .drivers import run_shuffled
 
 CUBE = 0.05
 
@@ -165,16 +166,6 @@ def test_min_accepted_draws_rounds_until_enough_samples_are_consistent(backend, 
 # --- determinism --------------------------------------------------------------------
 
 
-def run_shuffled(plan: ExplainPlan, backend, seed: int) -> dict:
-    rng = random.Random(seed)
-    pending = list(plan.start().jobs)
-    answer = None
-    while answer is None:
-        job = pending.pop(rng.randrange(len(pending)))
-        step = plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings))
-        pending += step.jobs
-        answer = step.answer
-    return {**answer, "backend": backend.name}
 
 
 DET = episode([cube("b0"), cube("b1", x=0.004, level=1)], action_x=0.01, sensor=0.003, actuation=0.008)

@@ -7,7 +7,6 @@ Grids and caps are small so the file runs quickly; the full-size comparison
 from __future__ import annotations
 
 import json
-import random
 
 import numpy as np
 import pytest
@@ -21,6 +20,7 @@ from stackcause.backends import create_backend
 from stackcause.errors import InvalidInput, LimitExceeded
 from stackcause.physics import RolloutOutcomes
 
+from .drivers import run_shuffled
 from .towers import aligned, column
 
 CUBE = {"size": [0.05, 0.05, 0.05], "mass": 0.1, "friction": 0.5}
@@ -200,19 +200,6 @@ def test_lattice_convexity_helpers():
     assert grid[in_shadow(segment, np.array([3, 2]), grid)].tolist() == [[4, 2]]
 
 
-def run_shuffled(plan, backend, seed):
-    """Drive a plan feeding results back in a random order, several jobs in flight."""
-    rng = random.Random(seed)
-    pending, cancelled = [], set()
-    step = plan.start()
-    while True:
-        pending.extend(step.jobs)
-        cancelled.update(step.cancel)
-        if step.answer is not None:
-            return {**step.answer, "backend": backend.name}
-        pending = [j for j in pending if j.key not in cancelled]
-        job = pending.pop(rng.randrange(len(pending)))
-        step = plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings))
 
 
 @pytest.mark.parametrize("impute, grid", [("convex", 3), ("convex", 5), ("none", 3)])

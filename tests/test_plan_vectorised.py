@@ -21,7 +21,33 @@ from stackcause.coordinator.requests import Limits
 from stackcause.noise import SensorNoise, sample_true_states
 from stackcause.physics import RolloutOutcomes, SimSettings
 
+from .drivers import run_shuffled
 from .towers import column
+
+
+def _separation_vector_form(c1: np.ndarray, a1: np.ndarray, c2: np.ndarray, a2: np.ndarray,
+                            with_direction: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`stackcause.geometry.separation` as it was written before (vectors and reductions): the reference."""
+    d = np.asarray(c1, dtype=float) - np.asarray(c2, dtype=float)
+    depth = np.full(d.shape[:-1], np.inf)
+    direction = np.zeros(d.shape)
+    direction[..., 0] = 1.0
+    for axes in (a1, a2):
+        for k in range(2):
+            axis = axes[..., k, :]
+            norm = np.linalg.norm(axis, axis=-1)
+            u = axis / np.where(norm > 0, norm, 1.0)[..., None]
+            r1 = np.abs(np.sum(a1[..., 0, :] * u, -1)) + np.abs(np.sum(a1[..., 1, :] * u, -1))
+            r2 = np.abs(np.sum(a2[..., 0, :] * u, -1)) + np.abs(np.sum(a2[..., 1, :] * u, -1))
+            along = np.sum(d * u, -1)
+            overlap = r1 + r2 - np.abs(along)
+            if not with_direction:
+                depth = np.minimum(depth, overlap)
+                continue
+            better = (overlap < depth) & (norm > 0)
+            depth = np.where(better, overlap, depth)
+            direction = np.where(better[..., None], np.where((along >= 0)[..., None], u, -u), direction)
+    return depth, (direction if with_direction else None)
 
 
 def test_union_of_shadows_equals_the_shadow_loop():
@@ -109,25 +135,13 @@ def test_separation_in_components_equals_the_vector_form():
         if trial % 5 == 0:
             a1[..., 0, :] = 0.0  # a degenerate axis is skipped
         for with_direction in (True, False):
-            d0, u0 = geometry._separation_vector_form(c1, a1, c2, a2, with_direction)
+            d0, u0 = _separation_vector_form(c1, a1, c2, a2, with_direction)
             d1, u1 = geometry.separation(c1, a1, c2, a2, with_direction)
             assert d0.shape == d1.shape and np.array_equal(d0, d1)
             if with_direction:
                 assert u0.shape == u1.shape and np.array_equal(u0, u1)
 
 
-def _run_shuffled(plan, backend, seed):
-    rng = random.Random(seed)
-    pending, cancelled = [], set()
-    step = plan.start()
-    while True:
-        pending.extend(step.jobs)
-        cancelled.update(step.cancel)
-        if step.answer is not None:
-            return step.answer
-        pending = [j for j in pending if j.key not in cancelled]
-        job = pending.pop(rng.randrange(len(pending)))
-        step = plan.on_result(job, backend.simulate(job.scene, job.poses, job.settings))
 
 
 def test_imputing_a_sample_once_its_part_of_a_wave_is_in_changes_nothing(examples_dir):
@@ -153,7 +167,7 @@ def test_imputing_a_sample_once_its_part_of_a_wave_is_in_changes_nothing(example
         reference = run_plan(late, backend)
         for seed, job_rollouts in ((1, 9), (2, 5), (3, 25)):
             plan = Counting(req, job_rollouts=job_rollouts)
-            answer = _run_shuffled(plan, backend, seed)
+            answer = run_shuffled(plan, backend, seed)
             assert {**answer, "backend": "mujoco"} == reference
             assert np.array_equal(plan._known_mat, late._known_mat) and np.array_equal(plan._sim, late._sim)
     assert Counting.early > 0  # samples were imputed before their wave ended
