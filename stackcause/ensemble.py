@@ -11,20 +11,12 @@ with the exact sign test of that split (McNemar's test: are the engines' probabi
 
 from __future__ import annotations
 
-import math
 from itertools import combinations
 from typing import Any, Mapping
 
+from .stats import sign_test_p
+
 SHOWN_SAMPLES = 20  # disagreeing sample indices listed per pair (the counts cover all of them)
-
-
-def sign_test_p(wins: int, losses: int) -> float:
-    """Exact two-sided sign test of ``wins`` against ``losses`` (ties dropped)."""
-    n = wins + losses
-    if n == 0:
-        return 1.0
-    tail = sum(math.comb(n, i) for i in range(min(wins, losses) + 1)) / 2.0 ** n
-    return float(min(1.0, 2 * tail))
 
 
 def compare(answers: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
