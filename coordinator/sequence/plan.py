@@ -13,6 +13,14 @@ sample count, where the beam of the next depth is chosen (the best child of each
 first, so a free order keeps several orders alive, then the rest by rank). The previous pass's best plan is
 always kept in the beam, so a later pass compares its plan with the earlier one on the same samples.
 
+The *incumbent* is the greedy's plan as the search can make it: the blocks in the listed order (in a free order
+the first listed of those not ruled out), each at the paper's threshold centroid among the step's candidates
+(:meth:`SequencePlan._incumbent_child`, judged on the first look's samples). It is kept in the beam at every
+depth, and a pass answers the search's best plan only if that beats the incumbent beyond sampling noise on
+the same samples (a paired sign test, :meth:`SequencePlan._answer_plan`); otherwise it answers the incumbent,
+so where the look-ahead has no evidence the planner makes the greedy's choice. A search stopped before its
+first pass finished answers the incumbent's prefix.
+
 Common random numbers: sample k of every node has the same belief sample and the same noise at each step
 (coordinator/sequence/model.py), so children are compared on paired samples, and outcomes are memoised by
 (node, sample): a later pass reuses every rollout an earlier one ran.
@@ -36,6 +44,7 @@ import numpy as np
 
 from stackcause.noise import sample_true_states
 from stackcause.physics import RolloutOutcomes
+from stackcause.stats import sign_test_p
 
 from ..plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
 from .model import (
@@ -58,6 +67,8 @@ KEEP_FRACTION = 1.0 / 3.0  # of the children still in the race, kept at each eli
 FIRST_PASS_SAMPLES = 16
 FIRST_STEP_WIDTH = 2  # the least beam width at the first step, in every pass
 TIE_SAMPLES = 2  # children whose values differ by at most this many samples' worth (or 5%) count as tied
+INCUMBENT_THRESHOLD = 0.9  # the greedy's per-step threshold (the paper's centroid rule) for the incumbent's poses
+DEPART_P = 0.05  # the search's plan replaces the incumbent only if a paired sign test says it is better at this level
 
 
 def tie_tolerance(n: int) -> float:
@@ -161,7 +172,10 @@ class SequencePlan:
         self.certified = 0  # of those, certified by the oracle (:meth:`_certify`)
         self.planned = 0
         self.passes_done: list[dict[str, Any]] = []
-        self.best: Node | None = None  # of the last finished pass
+        self.best: Node | None = None  # of the last finished pass: the plan answered (the incumbent unless departed)
+        self.search_best: Node | None = None  # the search's best whole plan of the last finished pass
+        self.incumbent: Node | None = None  # the greedy-like plan of the last pass (:meth:`_incumbent_child`)
+        self.departure: dict[str, Any] | None = None  # the last pass's paired comparison, search's best vs incumbent
         self.best_partial: Node | None = None  # the best prefix seen, for a budget that ends before any pass
         self.considered: dict[tuple, list[tuple[Node, int]]] = {}  # parent key -> (child, samples at its last look)
         self.exhausted = False
@@ -461,8 +475,9 @@ class SequencePlan:
             return
 
     def _one_pass(self, width: int, n: int) -> Iterator[list[tuple[tuple, np.ndarray]]]:
-        forced = self._chain(self.best) if self.best is not None else []
+        forced = self._chain(self.search_best) if self.search_best is not None else []
         beam = [self.root]
+        inc: Node = self.root  # the incumbent's prefix so far; always in the beam
         finished: list[Node] = []
         considered: dict[tuple, list[tuple[Node, int]]] = {}
         for depth in range(self.request.steps):
@@ -480,13 +495,18 @@ class SequencePlan:
             race = kids
             looks = self._looks(n)
             last_look: dict[tuple, int] = {}
+            inc_child: Node | None = None
             for look in looks:
                 yield from self._wave(self._need(race, look))
                 for node in race:
                     last_look[node.key] = look
                 race.sort(key=lambda node: self.rank_key(node, look))
-                if self.best is None:
-                    self._note_partial(race[0], look)
+                if inc_child is None and inc in beam:
+                    inc_child = self._incumbent_child([k for k in kids if k.parent is inc], look)
+                    if inc_child is not None and inc_child not in keep:
+                        keep.append(inc_child)
+                if self.best is None and inc_child is not None:
+                    self._note_partial(inc_child, look)  # with no finished pass, the answer is the incumbent's
                 if look < n:
                     count = max(self._width_at(depth, width), math.ceil(len(race) * KEEP_FRACTION))
                     kept = self._select(race, count, look)
@@ -498,6 +518,8 @@ class SequencePlan:
             beam = []
             for node in chosen:
                 (finished if self.terminal(node) else beam).append(node)
+            if inc_child is not None:
+                inc = inc_child
             if not beam:
                 break
         for parent in beam:  # the steps ran out (cannot happen: the last depth is terminal), kept for safety
@@ -505,10 +527,54 @@ class SequencePlan:
         if not finished:
             return
         finished.sort(key=lambda node: self.final_key(node, n))
-        self.best = finished[0]
+        self.search_best = finished[0]
+        incumbent = inc if inc in finished else None
+        self.incumbent = incumbent
+        self.best, self.departure = self._answer_plan(self.search_best, incumbent, n)
         self.considered = considered
         self.passes_done.append({"beam": width, "samples": n, "rollouts_simulated": self.simulated,
-                                 "value": self.value(self.best, n)})
+                                 "value": self.value(self.best, n), "search_value": self.value(self.search_best, n),
+                                 "departed": self.departure["departed"]})
+
+    def _incumbent_child(self, kids: list[Node], look: int) -> Node | None:
+        """The incumbent's next step among ``kids`` (the children of the incumbent's prefix, known on samples
+        [0, look)): the greedy's choice as the search can make it, for the block the greedy would place (the
+        first listed of those left; in a free order the first not ruled out): the paper's centroid rule, the
+        candidate nearest the centroid of those whose P(step) clears :data:`INCUMBENT_THRESHOLD` (none clearing:
+        the best ranked). The choice is a function of the outcomes on the first look's samples only, so every
+        pass (and every worker count) makes the same incumbent."""
+        if not kids:
+            return None
+        block = min(k.key[-1][0] for k in kids)
+        mine = [k for k in kids if k.key[-1][0] == block]
+        clear = [k for k in mine if self.p_step(k, look) >= INCUMBENT_THRESHOLD]
+        if not clear:
+            return min(mine, key=lambda k: self.rank_key(k, look))
+        cu = sum(k.candidate.u for k in clear) / len(clear)  # type: ignore[union-attr]
+        cv = sum(k.candidate.v for k in clear) / len(clear)  # type: ignore[union-attr]
+        return min(clear, key=lambda k: (round(math.hypot(k.candidate.u - cu, k.candidate.v - cv), 9),  # type: ignore[union-attr]
+                                         round(math.hypot(k.candidate.u, k.candidate.v), 9), k.key))  # type: ignore[union-attr]
+
+    def _answer_plan(self, alternative: Node, incumbent: Node | None, n: int) -> tuple[Node, dict[str, Any]]:
+        """The plan to answer: the incumbent (the greedy-like plan) unless the search's best plan beats it beyond
+        sampling noise on the same samples. Paired on samples [0, n) (common random numbers): ``wins`` samples
+        where the alternative succeeds (or, under ``height``, is taller) and the incumbent does not, ``losses``
+        the reverse; it departs if wins > losses and the exact two-sided sign test gives p < :data:`DEPART_P`.
+        Under ``target`` a plan in fewer steps departs too unless it is significantly worse (the objective's
+        preference, not a sampled estimate). With no look-ahead evidence the planner so makes the greedy's choice
+        and cannot be worse than it by construction; where the evidence is strong (the ledge) it departs."""
+        if incumbent is None or incumbent is alternative:
+            return alternative, {"departed": False, "wins": 0, "losses": 0, "p": 1.0,
+                                 "incumbent": incumbent is not None}
+        a, b = self.success(alternative, n), self.success(incumbent, n)
+        wins, losses = int((a > b + 1e-12).sum()), int((b > a + 1e-12).sum())
+        p = sign_test_p(wins, losses)
+        better = wins > losses and p < DEPART_P
+        worse = losses > wins and p < DEPART_P
+        shorter = self.request.objective == "target" and alternative.depth < incumbent.depth
+        departed = better or (shorter and not worse)
+        return (alternative if departed else incumbent), {"departed": departed, "wins": wins, "losses": losses,
+                                                           "p": p, "incumbent": True}
 
     def _width_at(self, depth: int, width: int) -> int:
         """The beam's width at ``depth``: the pass's, but at least two at the first step (if the request's beam

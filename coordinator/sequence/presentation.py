@@ -152,8 +152,22 @@ def sequence_answer(plan: "SequencePlan", stopped: bool = False) -> dict[str, An
         "yaws": list(req.yaws),
         "beam": req.beam,
         "samples": req.samples,
+        "incumbent": _incumbent_dict(plan),
     }
     return out
+
+
+def _incumbent_dict(plan: "SequencePlan") -> dict[str, Any] | None:
+    """The last finished pass's comparison of the search's best plan with the incumbent (the greedy-like plan):
+    whether the answer departed from the incumbent, on what paired evidence."""
+    d = plan.departure
+    if d is None:
+        return None
+    inc = plan.incumbent
+    return {**d, "first_step": ({"block": plan.request.blocks[inc.key[0][0]].name, "u": plan._chain(inc)[0].candidate.u,
+                                 "v": plan._chain(inc)[0].candidate.v} if inc is not None and inc.key else None),
+            "rule": "the search's plan is answered only if it beats the incumbent (the greedy's centroid choice, "
+                    "step by step) on the same samples: wins > losses, exact sign test p < 0.05"}
 
 
 def format_sequence(answer: dict[str, Any]) -> str:
