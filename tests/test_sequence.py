@@ -256,6 +256,46 @@ def test_an_early_pose_matters_greedy_leaves_the_steel_block_no_safe_pose(mujoco
     assert xs[0] <= 0.035 and xs[1] <= 0.035  # the ledge's inner end, over the base (edge at x = 4 cm)
     assert not _nominal_stands(mujoco, LEDGE, [LIGHT, STEEL], [ch["x"], second["chosen"]["x"]])
     assert _nominal_stands(mujoco, LEDGE, [LIGHT, STEEL], xs)
+    # it departed from the greedy's plan (the incumbent: the light block at the ledge's middle) on paired evidence
+    inc = answer["search"]["incumbent"]
+    assert inc["departed"] and inc["first_step"]["u"] == 0.0 and inc["wins"] > 10 * max(1, inc["losses"])
+    assert inc["p"] < 0.001
+
+
+def test_the_search_departs_from_the_greedy_incumbent_only_beyond_sampling_noise():
+    """The incumbent is the greedy's choice as the search makes it (the centroid of the candidates whose P(step)
+    clears 0.9), and the search's best plan replaces it only on a paired sign test at 5% over the same samples."""
+    plan = SequencePlan(parse_sequence(seq_request(SLAB, [SMALL], samples=16, budget=600), Limits()))
+    kids = plan.children(plan.root)
+    assert len(kids) == 9 and (kids[4].candidate.u, kids[4].candidate.v) == (0.0, 0.0)
+    # the threshold centroid: only the right column (u > 0) and the centre stand on the first look's samples
+    for k in kids:
+        k.stood[:4] = 1 if k.candidate.u > 0 or k is kids[4] else 0
+    chosen = plan._incumbent_child(kids, 4)
+    assert chosen.candidate.u > 0 and chosen.candidate.v == 0.0  # nearest the centroid (u = hu / 2, v = 0)
+    for k in kids:
+        k.stood[:4] = 1
+    assert plan._incumbent_child(kids, 4) is kids[4]  # all clear: the centre, as the greedy's centroid
+    inc, alt = kids[4], kids[0]
+    # a corner a little luckier (16/16 against 14/16): within sampling noise, the incumbent is answered
+    inc.stood[:16], alt.stood[:16] = 1, 1
+    inc.stood[[3, 9]] = 0
+    best, d = plan._answer_plan(alt, inc, 16)
+    assert best is inc and not d["departed"] and (d["wins"], d["losses"]) == (2, 0)
+    # paired, not marginal: 13/16 against 3/16 with every one of the incumbent's stands shared -> departs
+    inc.stood[:16] = 0
+    inc.stood[:3] = 1
+    alt.stood[:16] = 1
+    alt.stood[13:] = 0
+    best, d = plan._answer_plan(alt, inc, 16)
+    assert best is alt and d["departed"] and (d["wins"], d["losses"]) == (10, 0) and d["p"] < 0.01
+    # the same margin spread over discordant samples both ways is not enough: 8 wins, 4 losses
+    inc.stood[:16] = 0
+    inc.stood[12:16] = 1
+    alt.stood[:16] = 0
+    alt.stood[:8] = 1
+    best, d = plan._answer_plan(alt, inc, 16)
+    assert best is inc and (d["wins"], d["losses"]) == (8, 4) and d["p"] > 0.05
 
 
 @pytest.mark.farm
