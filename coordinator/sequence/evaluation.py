@@ -11,8 +11,9 @@ the same query plans the farm runs):
 - ``greedy-widest``: the same, but in the free-order task the blocks are taken widest footprint first (then
   heaviest): the obvious order heuristic (in the fixed-order task it is the greedy);
 - ``planner``: the sequence query (this package) with the blocks left; the first step of its plan is executed,
-  then it is asked again (receding horizon). At equal rollouts its budget per decision is the greedy's mean
-  rollouts per decision in the same run; at equal wall time (``planner-wall``) it is stopped, with its best plan
+  then it is asked again (receding horizon). At equal rollouts its search's budget per decision is the greedy's
+  mean rollouts per decision in the same run less its standing evidence's samples (so its outcomes, evidence
+  included, are about the greedy's); at equal wall time (``planner-wall``) it is stopped, with its best plan
   so far, when it has used the greedy's mean wall time per decision (not reproducible: wall time is not).
 
 Orders: ``fixed`` episodes list the blocks in an order that can be built (every block fits on the one before),
@@ -284,7 +285,9 @@ def evaluate(cfg: TaskConfig, model_name: str, world_name: str, log: Any = None)
             budget = wall = None
             if method.startswith("planner"):
                 greedy = [d for o in results.get("greedy", []) for d in o.decisions]
-                budget = int(statistics.mean(d["rollouts"] for d in greedy)) if greedy else None
+                # equal outcomes, the planner's own standing evidence included: its search gets the greedy's mean
+                # outcomes per decision less the evidence's samples (the fewest draws the evidence can take)
+                budget = (int(statistics.mean(d["rollouts"] for d in greedy)) - cfg.planner_samples) if greedy else None
                 if method == "planner-wall":
                     wall = statistics.mean(d["wall_s"] for d in greedy) if greedy else None
                     budget = 250_000  # the wall clock stops it
