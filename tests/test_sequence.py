@@ -271,11 +271,16 @@ def test_the_search_departs_from_the_greedy_incumbent_only_beyond_sampling_noise
     # the threshold centroid: only the right column (u > 0) and the centre stand on the first look's samples
     for k in kids:
         k.stood[:4] = 1 if k.candidate.u > 0 or k is kids[4] else 0
-    chosen = plan._incumbent_child(kids, 4)
-    assert chosen.candidate.u > 0 and chosen.candidate.v == 0.0  # nearest the centroid (u = hu / 2, v = 0)
+    hu = max(k.candidate.u for k in kids) * 3 / 2  # the grid's cells are at -2/3, 0, 2/3 of the half extent
+    centroid = plan._incumbent_child(kids, 4, last_look=False)  # a pose of its own, off the grid
+    assert centroid not in kids and centroid.parent is plan.root and centroid.key[0][1] == 9
+    assert (centroid.candidate.u, centroid.candidate.v) == (pytest.approx(hu / 2), 0.0)
+    assert plan._incumbent_child(kids, 4, last_look=False) is centroid  # the same node again (memoised)
+    nearest = plan._incumbent_child(kids, 4, last_look=True)  # no round left to roll it out: the nearest clear cell
+    assert nearest in kids and nearest.candidate.u == pytest.approx(2 * hu / 3) and nearest.candidate.v == 0.0
     for k in kids:
         k.stood[:4] = 1
-    assert plan._incumbent_child(kids, 4) is kids[4]  # all clear: the centre, as the greedy's centroid
+    assert plan._incumbent_child(kids, 4, last_look=False) is kids[4]  # all clear: the centre, a grid cell
     inc, alt = kids[4], kids[0]
     # a corner a little luckier (16/16 against 14/16): within sampling noise, the incumbent is answered
     inc.stood[:16], alt.stood[:16] = 1, 1

@@ -222,6 +222,7 @@ def run_episode(cfg: TaskConfig, ep: Episode, method: str, model: Any, world_eng
     if method == "greedy-widest" and cfg.order == "free":  # a fixed order is kept as listed
         left.sort(key=lambda b: (-b["size"][0] * b["size"][1], -b["mass"]))
     decisions = []
+    departure: dict[str, Any] = {}
     failure = None
     step = 0
     while left:
@@ -257,13 +258,15 @@ def run_episode(cfg: TaskConfig, ep: Episode, method: str, model: Any, world_eng
                 block = next(b for b in left if b["name"] == pose["block"])
                 rollouts = (answer["rollouts_simulated"] + answer.get("rollouts_certified", 0)
                             + answer["search"].get("certified", 0))
+                departure = answer["search"].get("incumbent") or {}
         except InvalidInput as exc:
             failure = f"step {step + 1}: no pose ({exc.field}: {exc.message[:80]})"
             break
         wall = time.perf_counter() - t0
         stood, final = _execute(cfg, world_engine, world, sizes, blocks_world, block, pose, ep.index, step)
         decisions.append({"block": block["name"], "rollouts": rollouts, "wall_s": wall, "stood": stood,
-                          "x": pose["x"], "y": pose["y"]})
+                          "x": pose["x"], "y": pose["y"],
+                          "departed": bool(departure.get("departed")) if not method.startswith("greedy") else None})
         if not stood:
             failure = f"step {step + 1}: the world's tower fell"
             break
@@ -318,6 +321,8 @@ def summarise(cfg: TaskConfig, model_name: str, world_name: str, results: dict[s
             "rollouts_per_decision": statistics.mean(d["rollouts"] for d in decisions) if decisions else 0,
             "median_wall_s_per_decision": statistics.median(d["wall_s"] for d in decisions) if decisions else 0,
             "per_episode": [int(o.success) for o in outs],
+            "departures": sum(1 for d in decisions if d.get("departed")),  # planner: decisions off the incumbent
+            "decisions": len(decisions),
         }
     if "greedy" in results:
         g = results["greedy"]
@@ -342,6 +347,10 @@ def format_summary(summary: dict[str, Any]) -> str:
         lines.append(f"| {method} | {m['successes']}/{m['episodes']} | {m['blocks_placed']:.2f} | {m['no_pose_failures']} "
                      f"| {m['fell_failures']} | {m['rollouts_per_decision']:.0f} | {m['median_wall_s_per_decision']:.2f} | "
                      + (f"{vs['wins']}/{vs['losses']}, {vs['sign_test_p']:.3f}" if vs else "-") + " |")
+    for method, m in summary["methods"].items():
+        if method.startswith("planner") and m.get("decisions"):
+            lines.append(f"{method}: departed from the incumbent (the greedy's centroid plan) in {m['departures']} of "
+                         f"{m['decisions']} decisions")
     return "\n".join(lines)
 
 

@@ -167,6 +167,7 @@ class SequencePlan:
         self.root = root
         self.nodes: dict[tuple, Node] = {(): root}
         self._cands: dict[tuple, list[Candidate]] = {}
+        self._extra: dict[tuple, list[Candidate]] = {}  # (parent key, block) -> off-grid candidates (the incumbent's)
         self.passes = self._pass_schedule()
         self.simulated = 0  # outcomes known (simulated or certified): what the budget counts
         self.certified = 0  # of those, certified by the oracle (:meth:`_certify`)
@@ -338,7 +339,8 @@ class SequencePlan:
         found = self.nodes.get(key)
         if found is not None:
             return found
-        cand = self.candidates(node, block)[c]
+        grid = self.candidates(node, block)
+        cand = grid[c] if c < len(grid) else self._extra[(node.key, block)][c - len(grid)]
         b = self.request.blocks[block]
         size = np.array(b.size_m, dtype=float)
         sizes = np.vstack([node.sizes, size[None]])
@@ -502,11 +504,16 @@ class SequencePlan:
                     last_look[node.key] = look
                 race.sort(key=lambda node: self.rank_key(node, look))
                 if inc_child is None and inc in beam:
-                    inc_child = self._incumbent_child([k for k in kids if k.parent is inc], look)
+                    inc_child = self._incumbent_child([k for k in kids if k.parent is inc], look, look >= n)
                     if inc_child is not None and inc_child not in keep:
                         keep.append(inc_child)
-                if self.best is None and inc_child is not None:
-                    self._note_partial(inc_child, look)  # with no finished pass, the answer is the incumbent's
+                    if inc_child is not None and inc_child not in kids:  # the centroid, off the grid
+                        kids.append(inc_child)
+                if self.best is None and inc_child is not None:  # with no finished pass, the incumbent's prefix
+                    known = inc_child if (inc_child.stood[:look] >= 0).all() else self._incumbent_child(
+                        [k for k in kids if k.parent is inc and k is not inc_child], look, True)
+                    if known is not None:
+                        self._note_partial(known, look)
                 if look < n:
                     count = max(self._width_at(depth, width), math.ceil(len(race) * KEEP_FRACTION))
                     kept = self._select(race, count, look)
@@ -536,13 +543,15 @@ class SequencePlan:
                                  "value": self.value(self.best, n), "search_value": self.value(self.search_best, n),
                                  "departed": self.departure["departed"]})
 
-    def _incumbent_child(self, kids: list[Node], look: int) -> Node | None:
+    def _incumbent_child(self, kids: list[Node], look: int, last_look: bool) -> Node | None:
         """The incumbent's next step among ``kids`` (the children of the incumbent's prefix, known on samples
         [0, look)): the greedy's choice as the search can make it, for the block the greedy would place (the
-        first listed of those left; in a free order the first not ruled out): the paper's centroid rule, the
-        candidate nearest the centroid of those whose P(step) clears :data:`INCUMBENT_THRESHOLD` (none clearing:
-        the best ranked). The choice is a function of the outcomes on the first look's samples only, so every
-        pass (and every worker count) makes the same incumbent."""
+        first listed of those left; in a free order the first not ruled out), by the paper's centroid rule: the
+        pose at the centroid of the candidates whose P(step) clears :data:`INCUMBENT_THRESHOLD` (of the yaw with
+        the most of them; none clearing: the best ranked candidate). The centroid is a pose of its own, off the
+        grid (a new child, rolled out from the next elimination round on), unless this is the last round, when it
+        is the clearing candidate nearest the centroid. A function of the outcomes on the first look's samples,
+        so every pass (and every worker count) makes the same incumbent."""
         if not kids:
             return None
         block = min(k.key[-1][0] for k in kids)
@@ -550,10 +559,22 @@ class SequencePlan:
         clear = [k for k in mine if self.p_step(k, look) >= INCUMBENT_THRESHOLD]
         if not clear:
             return min(mine, key=lambda k: self.rank_key(k, look))
-        cu = sum(k.candidate.u for k in clear) / len(clear)  # type: ignore[union-attr]
-        cv = sum(k.candidate.v for k in clear) / len(clear)  # type: ignore[union-attr]
-        return min(clear, key=lambda k: (round(math.hypot(k.candidate.u - cu, k.candidate.v - cv), 9),  # type: ignore[union-attr]
-                                         round(math.hypot(k.candidate.u, k.candidate.v), 9), k.key))  # type: ignore[union-attr]
+        yaws = [k.candidate.yaw_rel for k in clear]  # type: ignore[union-attr]
+        yaw = max(dict.fromkeys(yaws), key=yaws.count)
+        clear = [k for k in clear if k.candidate.yaw_rel == yaw]  # type: ignore[union-attr]
+        cu = float(np.mean([k.candidate.u for k in clear]))  # type: ignore[union-attr]
+        cv = float(np.mean([k.candidate.v for k in clear]))  # type: ignore[union-attr]
+        nearest = min(clear, key=lambda k: (round(math.hypot(k.candidate.u - cu, k.candidate.v - cv), 9),  # type: ignore[union-attr]
+                                            round(math.hypot(k.candidate.u, k.candidate.v), 9), k.key))  # type: ignore[union-attr]
+        if last_look or math.hypot(nearest.candidate.u - cu, nearest.candidate.v - cv) < 1e-9:  # type: ignore[union-attr]
+            return nearest
+        parent = nearest.parent
+        assert parent is not None
+        extra = self._extra.setdefault((parent.key, block), [])
+        centroid = Candidate(round(cu, 12), round(cv, 12), yaw)
+        if centroid not in extra:
+            extra.append(centroid)
+        return self.child(parent, block, len(self.candidates(parent, block)) + extra.index(centroid))
 
     def _answer_plan(self, alternative: Node, incumbent: Node | None, n: int) -> tuple[Node, dict[str, Any]]:
         """The plan to answer: the incumbent (the greedy-like plan) unless the search's best plan beats it beyond
