@@ -203,5 +203,9 @@ def format_sequence(answer: dict[str, Any]) -> str:
                  + (" (budget exhausted)" if srch["budget_exhausted"] else "")
                  + f", {answer.get('rollouts_simulated', 0)} simulated with the evidence, "
                  f"{answer.get('backend', '?')}, seed {answer['seed']}, {answer.get('elapsed_s', 0):.2f} s")
+    inc = srch.get("incumbent")
+    if inc and inc.get("incumbent"):
+        lines.append(f"  {'departed from' if inc['departed'] else 'kept'} the incumbent (the greedy's centroid plan): "
+                     f"{inc['wins']} samples better, {inc['losses']} worse, sign test p = {inc['p']:.3g}")
     lines.append(f"  receding horizon: {answer['receding_horizon']}")
     return "\n".join(lines)
