@@ -44,6 +44,7 @@ import numpy as np
 
 from stackcause.noise import sample_true_states
 from stackcause.physics import RolloutOutcomes
+from stackcause import stats
 from stackcause.stats import sign_test_p
 
 from ..plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
@@ -556,7 +557,7 @@ class SequencePlan:
             return None
         block = min(k.key[-1][0] for k in kids)
         mine = [k for k in kids if k.key[-1][0] == block]
-        clear = [k for k in mine if self.p_step(k, look) >= INCUMBENT_THRESHOLD]
+        clear = [k for k in mine if self._may_clear(k, look)]
         if not clear:
             return min(mine, key=lambda k: self.rank_key(k, look))
         yaws = [k.candidate.yaw_rel for k in clear]  # type: ignore[union-attr]
@@ -575,6 +576,16 @@ class SequencePlan:
         if centroid not in extra:
             extra.append(centroid)
         return self.child(parent, block, len(self.candidates(parent, block)) + extra.index(centroid))
+
+    def _may_clear(self, node: Node, look: int) -> bool:
+        """Whether a step's P(step) may clear :data:`INCUMBENT_THRESHOLD` on samples [0, look): the Wilson 95% upper
+        bound reaches it. The greedy judges each candidate on 40 samples; on the first look's 4, a point estimate
+        would drop a safe cell whenever one sample falls (a cell of P 0.95 in one of five looks) and skew the
+        centroid; with the bound, 3 of 4 clear and 2 of 4 do not."""
+        parent = node.parent
+        assert parent is not None
+        before = self.alive(parent, look)
+        return before > 0 and stats.wilson_interval(self.alive(node, look), before)[1] >= INCUMBENT_THRESHOLD
 
     def _answer_plan(self, alternative: Node, incumbent: Node | None, n: int) -> tuple[Node, dict[str, Any]]:
         """The plan to answer: the incumbent (the greedy-like plan) unless the search's best plan beats it beyond
