@@ -548,7 +548,8 @@ class SequencePlan:
         """The incumbent's next step among ``kids`` (the children of the incumbent's prefix, known on samples
         [0, look)): the greedy's choice as the search can make it, for the block the greedy would place (the
         first listed of those left; in a free order the first not ruled out), by the paper's centroid rule: the
-        pose at the centroid of the candidates whose P(step) clears :data:`INCUMBENT_THRESHOLD` (of the yaw with
+        pose at the centroid of the candidates whose P(step) may clear :data:`INCUMBENT_THRESHOLD`
+        (:meth:`_may_clear`; of the yaw with
         the most of them; none clearing: the best ranked candidate). The centroid is a pose of its own, off the
         grid (a new child, rolled out from the next elimination round on), unless this is the last round, when it
         is the clearing candidate nearest the centroid. A function of the outcomes on the first look's samples,
