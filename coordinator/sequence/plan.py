@@ -42,9 +42,9 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from stackcause import stats
 from stackcause.noise import sample_true_states
 from stackcause.physics import RolloutOutcomes
-from stackcause import stats
 from stackcause.stats import sign_test_p
 
 from ..plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
