@@ -145,8 +145,10 @@ def test_target_height_and_expected_height_choose_the_tall_block(mujoco):
 
 
 def test_a_step_under_the_threshold_is_said(mujoco):
-    # the top block is already near its static limit: every step on it is risky
+    # the top block is already near its static limit: with 6 mm actuation noise every step on it is risky (at
+    # 3 mm the incumbent's off-grid centroid, over the block's supported side, stands in all 32 samples)
     req = seq_request(column([0.0, 0.023]), [CUBE], step_threshold=0.999, budget=600, samples=32)
+    req["actuation_noise"] = {"sigma_x_m": 0.006, "sigma_y_m": 0.006}
     answer = run_plan(plan_for(req), mujoco)
     step = answer["plan"][0]
     assert step["p_step"] < 0.999 and not step["clears_threshold"] and "threshold" in answer["note"]
