@@ -190,3 +190,15 @@ class GivenStanding:
             d, p = self.inner.progress()
             done, planned = done + d, planned + p
         return done, planned
+
+
+def conditioned_on_standing(request: Any, build: Callable[[np.ndarray | None], QueryPlan], *, kind: str,
+                            wanted: int, job_rollouts: int = DEFAULT_JOB_ROLLOUTS) -> QueryPlan:
+    """A query's plan conditioned on its observed tower standing unless ``request.given_standing`` is off:
+    ``build(None)`` then, else the standing evidence (``wanted`` accepted samples) before ``build(accepted)``.
+    ``request`` has ``tower``, ``sensor_noise``, ``seed``, ``settings``, ``given_standing`` and ``backend``."""
+    if not request.given_standing:
+        return build(None)
+    evidence = StandingEvidence(request.tower, request.sensor_noise, request.seed, request.settings,
+                                wanted=wanted, job_rollouts=job_rollouts)
+    return GivenStanding(evidence, build, kind=kind, backend=request.backend)

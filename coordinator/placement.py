@@ -61,7 +61,7 @@ from stackcause.noise import ACTUATION_STREAM, ActuationNoise, SensorNoise, samp
 from stackcause.physics import BlockBody, RolloutOutcomes, Scene, SimSettings
 from stackcause.tower import Block, Tower, parse_block
 
-from .evidence import GivenStanding, StandingEvidence
+from .evidence import GivenStanding, conditioned_on_standing
 from .lattice import in_any_shadow, in_hull, lattice_hull
 from .plans import DEFAULT_JOB_ROLLOUTS, RolloutJob, Step
 from .requests import (
@@ -894,15 +894,12 @@ class PlacementPlan:
 def make_placement_plan(request: PlacementRequest, job_rollouts: int = DEFAULT_JOB_ROLLOUTS,
                         lookahead: int = 0) -> "PlacementPlan | GivenStanding":
     """The placement query's plan: conditioned on the observed tower standing unless the request says not."""
-    if not request.given_standing:
-        return PlacementPlan(request, job_rollouts=job_rollouts, lookahead=lookahead)
-    evidence = StandingEvidence(request.tower, request.sensor_noise, request.seed, request.settings,
-                                wanted=request.samples_per_candidate, job_rollouts=job_rollouts)
 
     def build(accepted: np.ndarray | None) -> PlacementPlan:
         return PlacementPlan(request, job_rollouts=job_rollouts, lookahead=lookahead, state_indices=accepted)
 
-    return GivenStanding(evidence, build, kind=PlacementPlan.kind, backend=request.backend)
+    return conditioned_on_standing(request, build, kind=PlacementPlan.kind, wanted=request.samples_per_candidate,
+                                   job_rollouts=job_rollouts)
 
 
 def format_placement(answer: dict[str, Any]) -> str:

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..evidence import GivenStanding, StandingEvidence
+from ..evidence import GivenStanding, conditioned_on_standing
 from ..plans import DEFAULT_JOB_ROLLOUTS
 from .model import SequenceRequest, parse_sequence
 from .plan import SequencePlan
@@ -24,15 +24,12 @@ def make_sequence_plan(request: SequenceRequest, job_rollouts: int = DEFAULT_JOB
     """The sequence query's plan: conditioned on the observed tower standing unless the request says not.
     A time limit counts from now (the evidence's rollouts included)."""
     started = time.monotonic()
-    if not request.given_standing:
-        return SequencePlan(request, job_rollouts=job_rollouts, started_at=started)
-    evidence = StandingEvidence(request.tower, request.sensor_noise, request.seed, request.settings,
-                                wanted=request.samples, job_rollouts=job_rollouts)
 
     def build(accepted: np.ndarray | None) -> SequencePlan:
         return SequencePlan(request, job_rollouts=job_rollouts, state_indices=accepted, started_at=started)
 
-    return GivenStanding(evidence, build, kind=SequencePlan.kind, backend=request.backend)
+    return conditioned_on_standing(request, build, kind=SequencePlan.kind, wanted=request.samples,
+                                   job_rollouts=job_rollouts)
 
 
 def sequence_cost(req: SequenceRequest) -> Any:
