@@ -124,7 +124,7 @@ class Client:
             "tower": _tower_dict(tower),
             "samples": samples,
             "seed": seed,
-            "sensor_noise": {"sigma_x_m": sensor_sigma_m, "sigma_y_m": sensor_sigma_m, "sigma_yaw_rad": sensor_sigma_yaw_rad},
+            "sensor_noise": _planar_noise(sensor_sigma_m, sensor_sigma_yaw_rad),
         }
         if backend is not None:
             request["backend"] = backend
@@ -200,9 +200,8 @@ class Client:
             "grid": grid,
             "threshold": threshold,
             "samples_per_candidate": samples_per_candidate,
-            "sensor_noise": {"sigma_x_m": sensor_sigma_m, "sigma_y_m": sensor_sigma_m, "sigma_yaw_rad": sensor_sigma_yaw_rad},
-            "actuation_noise": {"sigma_x_m": actuation_sigma_m, "sigma_y_m": actuation_sigma_m,
-                                "sigma_yaw_rad": actuation_sigma_yaw_rad},
+            "sensor_noise": _planar_noise(sensor_sigma_m, sensor_sigma_yaw_rad),
+            "actuation_noise": _planar_noise(actuation_sigma_m, actuation_sigma_yaw_rad),
             "strategy": strategy,
             "seed": seed,
             "exhaustive": exhaustive,
@@ -243,9 +242,8 @@ class Client:
                        for k, b in enumerate(blocks)],
             "order": order,
             "step_threshold": step_threshold,
-            "sensor_noise": {"sigma_x_m": sensor_sigma_m, "sigma_y_m": sensor_sigma_m, "sigma_yaw_rad": sensor_sigma_yaw_rad},
-            "actuation_noise": {"sigma_x_m": actuation_sigma_m, "sigma_y_m": actuation_sigma_m,
-                                "sigma_yaw_rad": actuation_sigma_yaw_rad},
+            "sensor_noise": _planar_noise(sensor_sigma_m, sensor_sigma_yaw_rad),
+            "actuation_noise": _planar_noise(actuation_sigma_m, actuation_sigma_yaw_rad),
             "seed": seed,
             **options,
         }
@@ -380,6 +378,11 @@ def _credential_name(config_file: str | Path) -> str | None:
 
 def _is_json(encoding: Any) -> bool:
     return protocol.is_json_encoding(str(encoding) if encoding is not None else None)
+
+
+def _planar_noise(sigma_m: float, sigma_yaw_rad: float) -> dict[str, float]:
+    """A request's sensor or actuation noise: the same sigma along x and y, and one in yaw."""
+    return {"sigma_x_m": sigma_m, "sigma_y_m": sigma_m, "sigma_yaw_rad": sigma_yaw_rad}
 
 
 def _tower_dict(tower: Tower | dict[str, Any] | str | Path) -> dict[str, Any]:
